@@ -1,0 +1,27 @@
+PY := .venv/bin/python
+PIP := .venv/bin/pip
+
+.PHONY: install test test-all lint run clean
+
+.venv/.installed: pyproject.toml
+	python3 -m venv .venv
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q -e ".[test]"
+	touch $@
+
+install: .venv/.installed
+
+test: install
+	$(PY) -m pytest -q
+
+test-all: install
+	$(PY) -m pytest -q -m ""
+
+lint: install
+	.venv/bin/ruff check sc3jax tests experiments
+
+run: install
+	.venv/bin/sc3jax evaluate --b-max 50000 --episodes 1000 --seed 0
+
+clean:
+	rm -rf .venv build *.egg-info

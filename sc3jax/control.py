@@ -1,0 +1,121 @@
+"""LQR control and Kalman filtering of the SC3 loop (paper §III-A).
+
+All functions are pure and jittable, and work for float32 and float64 alike.
+The Riccati equation (paper eq. "Riccati") is solved by the structured
+doubling algorithm (SDA) with a fixed number of doublings, so that the solver
+is a plain `fori_loop`: jittable, vmappable over scenarios and
+reverse-differentiable.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+#: Doublings of the SDA. The error contracts like r^(2^k) with r the spectral
+#: radius of the closed loop; 30 doublings resolve any loop with r < 1 - 1e-8.
+SDA_ITERATIONS = 30
+
+
+def symmetrize(A: Array) -> Array:
+    """Return (A + A^T) / 2 over the last two axes."""
+    return 0.5 * (A + jnp.swapaxes(A, -1, -2))
+
+
+def dare(Phi: Array, Gamma: Array, Q: Array, R: Array) -> Array:
+    """Stabilising solution S of the discrete algebraic Riccati equation.
+
+    S = Φ^T S Φ − Φ^T S Γ (R + Γ^T S Γ)^{-1} Γ^T S Φ + Q      (paper eq. Riccati)
+
+    Structured doubling (Chu, Fan & Lin 2005) on the equivalent form
+    S = Φ^T S (I + Γ R^{-1} Γ^T S)^{-1} Φ + Q. Requires (Φ, Γ) stabilisable
+    and Q ≻ 0 (checked by `Scenario` validation, not here: this runs under jit).
+    """
+    n = Phi.shape[-1]
+    eye = jnp.eye(n, dtype=Phi.dtype)
+    G0 = Gamma @ jnp.linalg.solve(R, Gamma.T)
+
+    def doubling(_, carry):
+        A, G, H = carry
+        W = eye + G @ H
+        WA = jnp.linalg.solve(W, A)
+        WG = jnp.linalg.solve(W, G)
+        A_next = A @ WA
+        G_next = symmetrize(G + A @ WG @ A.T)
+        H_next = symmetrize(H + A.T @ H @ WA)
+        return A_next, G_next, H_next
+
+    _, _, S = jax.lax.fori_loop(0, SDA_ITERATIONS, doubling, (Phi, G0, symmetrize(Q)))
+    return S
+
+
+def dare_residual(S: Array, Phi: Array, Gamma: Array, Q: Array, R: Array) -> Array:
+    """Max-abs residual of the Riccati equation relative to max |S| (a convergence check)."""
+    BtS = Gamma.T @ S
+    rhs = Phi.T @ S @ Phi - (BtS @ Phi).T @ jnp.linalg.solve(R + BtS @ Gamma, BtS @ Phi) + Q
+    return jnp.max(jnp.abs(rhs - S)) / jnp.maximum(jnp.max(jnp.abs(S)), 1e-30)
+
+
+def lqr_gain(Phi: Array, Gamma: Array, R: Array, S: Array) -> Array:
+    """LQR gain G = (R + Γ^T S Γ)^{-1} Γ^T S Φ, so that u = −G x̂ (paper §III-A)."""
+    BtS = Gamma.T @ S
+    return jnp.linalg.solve(R + BtS @ Gamma, BtS @ Phi)
+
+
+def lqr(Phi: Array, Gamma: Array, Q: Array, R: Array) -> tuple[Array, Array, Array]:
+    """Return (G, S, M) with M = G^T (R + Γ^T S Γ) G, the weight of tr(M P_t) in the
+    LQG cost identity (SPEC §1)."""
+    S = dare(Phi, Gamma, Q, R)
+    G = lqr_gain(Phi, Gamma, R, S)
+    M = symmetrize(G.T @ (R + Gamma.T @ S @ Gamma) @ G)
+    return G, S, M
+
+
+def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
+    """Kalman quantities in the precision-weighted form that is safe at π_k = 0.
+
+    With L = diag(√π) the whitening of the total measurement noise (π_k is the
+    precision 1/(σ_w,k² + σ_n,k²), zero for a silent sensor), the whitened rows
+    Cw = L C and S = Cw P Cw^T + I ⪰ I:
+
+        K_t = P C^T (C P C^T + W̃)^{-1} = P Cw^T S^{-1} L.
+
+    Returns (Kw, Cw) with Kw = P Cw^T S^{-1} the gain on the whitened innovation;
+    a sensor with π_k = 0 has a zero row in Cw, so its gain column is exactly 0.
+    """
+    Cw = jnp.sqrt(pi)[:, None] * C
+    S = Cw @ P @ Cw.T + jnp.eye(C.shape[0], dtype=P.dtype)
+    Kw = jnp.linalg.solve(S, Cw @ P).T  # S symmetric: (S^{-1} Cw P)^T = P Cw^T S^{-1}
+    return Kw, Cw
+
+
+def kalman_gain(P: Array, C: Array, pi: Array) -> Array:
+    """Kalman gain K_t (n, K) of paper eq. (K_t), from noise precisions π (K,)."""
+    Kw, _ = kalman_gain_whitened(P, C, pi)
+    return Kw * jnp.sqrt(pi)[None, :]
+
+
+def kalman_update(
+    xhat: Array, P: Array, C: Array, pi: Array, innovation_w: Array
+) -> tuple[Array, Array]:
+    """Measurement update x̂_t, P_t (paper eqs. estimation, P_t).
+
+    `innovation_w` is the whitened innovation L (ỹ − C x̂_{t|t-1}); a silent
+    sensor's entry is ignored exactly. The covariance uses the Joseph form
+    P_t = (I − K C) P (I − K C)^T + K W̃ K^T, written with whitened quantities
+    (K W̃ K^T = Kw Kw^T), which is a sum of PSD terms and stays PSD in float32.
+    """
+    Kw, Cw = kalman_gain_whitened(P, C, pi)
+    x_post = xhat + Kw @ innovation_w
+    I_KC = jnp.eye(P.shape[0], dtype=P.dtype) - Kw @ Cw
+    P_post = symmetrize(I_KC @ P @ I_KC.T + Kw @ Kw.T)
+    return x_post, P_post
+
+
+def kalman_predict(
+    x_post: Array, P_post: Array, u: Array, Phi: Array, Gamma: Array, V: Array
+) -> tuple[Array, Array]:
+    """Time update x̂_{t+1|t} = Φ x̂_t + Γ u_t, P_{t+1|t} = Φ P_t Φ^T + V (paper eqs. update1–2)."""
+    return Phi @ x_post + Gamma @ u, symmetrize(Phi @ P_post @ Phi.T + V)
