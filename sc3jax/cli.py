@@ -55,14 +55,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     for name in args.schemes:
         results.append(evaluate(scenario, name, key, episodes=args.episodes))
     elapsed = time.perf_counter() - start
-    title = (f"B_max = {float(scenario.B_max) / 1e3:g} kHz, {args.episodes} episodes x "
-             f"{scenario.horizon} cycles, seed {args.seed}: mean LQR cost per cycle")  # fmt: skip
+    title = (
+        f"B_max = {float(scenario.B_max) / 1e3:g} kHz, {args.episodes} episodes x "
+        f"{scenario.horizon} cycles, seed {args.seed}: mean LQR cost per cycle"
+    )
     print(format_table(results, title))
     print(f"evaluated {len(results)} schemes in {elapsed:.1f} s")
     if args.out:
-        config = {"command": "evaluate", "schemes": list(args.schemes), "episodes": args.episodes,
-                  "seed": args.seed, "scenario_file": args.scenario, "system": args.system,
-                  "scenario_seed": args.scenario_seed}  # fmt: skip
+        config = {
+            "command": "evaluate",
+            "schemes": list(args.schemes),
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "scenario_file": args.scenario,
+            "system": args.system,
+            "scenario_seed": args.scenario_seed,
+        }
         _write_json(args.out, config, scenario, results)
         print(f"wrote {args.out}")
     return 0
@@ -73,10 +81,18 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--scenario", metavar="FILE", help="scenario JSON (default: paper default)")
     p.add_argument("--b-max", type=float, metavar="HZ", help="override the bandwidth budget")
-    p.add_argument("--system", default="paper", choices=SYSTEMS,
-                   help="built-in system when no --scenario is given")  # fmt: skip
-    p.add_argument("--scenario-seed", type=int, default=0,
-                   help="seed of the sensor positions and P1 of the built-in scenario")  # fmt: skip
+    p.add_argument(
+        "--system",
+        default="paper",
+        choices=SYSTEMS,
+        help="built-in system when no --scenario is given",
+    )
+    p.add_argument(
+        "--scenario-seed",
+        type=int,
+        default=0,
+        help="seed of the sensor positions and P1 of the built-in scenario",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:

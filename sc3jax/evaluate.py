@@ -26,8 +26,15 @@ from sc3jax.scenario import Scenario
 Array = jax.Array
 
 #: Keys of one scheme's entry in the JSON results (CLI `--out`).
-RESULT_KEYS = ("cost_mean", "cost_ci95", "state_cost", "input_cost", "throughput",
-               "bandwidth_share", "diverged")  # fmt: skip
+RESULT_KEYS = (
+    "cost_mean",
+    "cost_ci95",
+    "state_cost",
+    "input_cost",
+    "throughput",
+    "bandwidth_share",
+    "diverged",
+)
 
 
 def _scheme_key(step_key: Array) -> Array:
@@ -76,8 +83,8 @@ def summarize(metrics: dict[str, Array]) -> dict[str, Array]:
 
     cost = metrics["cost"]
     var = jnp.sum(jnp.where(finite, (cost - mean(cost)) ** 2, 0.0)) / jnp.maximum(n - 1, 1)
-    out = {name: mean(metrics[name]) for name in
-           ("cost", "state_cost", "input_cost", "throughput", "bandwidth_share", "expected_cost")}  # fmt: skip
+    names = ("cost", "state_cost", "input_cost", "throughput", "bandwidth_share", "expected_cost")
+    out = {name: mean(metrics[name]) for name in names}
     out["cost_ci95"] = 1.96 * jnp.sqrt(var / n)
     out["diverged"] = jnp.mean(metrics["diverged"].astype(cost.dtype))
     out["nonfinite"] = jnp.mean((~finite).astype(cost.dtype))
@@ -103,8 +110,7 @@ class EvalResult:
 
     def to_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in RESULT_KEYS}
-        d.update(nonfinite=self.nonfinite, expected_cost=self.expected_cost,
-                 episodes=self.episodes)  # fmt: skip
+        d.update(nonfinite=self.nonfinite, expected_cost=self.expected_cost, episodes=self.episodes)
         return d
 
 
@@ -144,6 +150,7 @@ def pooled(name: str, results: list[EvalResult]) -> EvalResult:
     """Pool the episodes of several evaluations (e.g. seeds of one agent) into one result."""
     costs = np.concatenate([r.episode_cost for r in results])
     finite = np.isfinite(costs)
+    episodes = [r.episodes for r in results]
     weights = np.array([r.episodes * (1 - r.nonfinite) for r in results])
     w = weights / max(weights.sum(), 1)
 
@@ -159,9 +166,7 @@ def pooled(name: str, results: list[EvalResult]) -> EvalResult:
         input_cost=avg("input_cost"),
         throughput=avg("throughput"),
         bandwidth_share=list(np.dot(w, [r.bandwidth_share for r in results])),
-        diverged=float(
-            np.average([r.diverged for r in results], weights=[r.episodes for r in results])
-        ),
+        diverged=float(np.average([r.diverged for r in results], weights=episodes)),
         nonfinite=float(1 - finite.mean()),
         expected_cost=avg("expected_cost"),
         episodes=len(costs),
@@ -171,8 +176,10 @@ def pooled(name: str, results: list[EvalResult]) -> EvalResult:
 
 def format_table(results: list[EvalResult], title: str = "") -> str:
     """A fixed-width table: scheme, cost ± CI, state, input, throughput, diverged."""
-    header = f"{'scheme':<14}{'cost (95% CI)':>22}{'state':>11}{'input':>11}" \
-             f"{'bits/cycle':>12}{'diverged':>10}"  # fmt: skip
+    header = (
+        f"{'scheme':<14}{'cost (95% CI)':>22}{'state':>11}{'input':>11}"
+        f"{'bits/cycle':>12}{'diverged':>10}"
+    )
     lines = [title] if title else []
     lines += [header, "-" * len(header)]
     for r in results:

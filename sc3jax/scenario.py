@@ -199,9 +199,17 @@ def validate(**f: Any) -> dict[str, Any]:
         out[name] = _as_array(name, f[name], 0)
     n, m, K = out["Phi"].shape[0], out["Gamma"].shape[1], out["C"].shape[0]
     shapes = {
-        "Phi": (n, n), "Gamma": (n, m), "V": (n, n), "Q": (n, n), "R": (m, m),
-        "C": (K, n), "P1": (n, n), "sigma_w2": (K,), "g": (K,), "p": (K,),
-    }  # fmt: skip
+        "Phi": (n, n),
+        "Gamma": (n, m),
+        "V": (n, n),
+        "Q": (n, n),
+        "R": (m, m),
+        "C": (K, n),
+        "P1": (n, n),
+        "sigma_w2": (K,),
+        "g": (K,),
+        "p": (K,),
+    }
     for name, shape in shapes.items():
         if out[name].shape != shape:
             raise ValueError(
@@ -243,8 +251,13 @@ def make_scenario(dtype: Any = None, **fields: Any) -> Scenario:
     `horizon` (40), `cost_threshold` (100), `unstable_steps` (3) and
     `signal_variance` ("innovation") may be omitted.
     """
-    fields = {"horizon": 40, "cost_threshold": 100.0, "unstable_steps": 3,
-              "signal_variance": "innovation", **fields}  # fmt: skip
+    fields = {
+        "horizon": 40,
+        "cost_threshold": 100.0,
+        "unstable_steps": 3,
+        "signal_variance": "innovation",
+        **fields,
+    }
     missing = [k for k in JSON_KEYS if k not in fields]
     if missing:
         raise ValueError(f"scenario: missing fields {missing}")
@@ -255,8 +268,7 @@ def make_scenario(dtype: Any = None, **fields: Any) -> Scenario:
     dtype = dtype or jnp.zeros(()).dtype
     arrays = {k: jnp.asarray(checked[k], dtype=dtype) for k in _ARRAY_KEYS}
     G, S, M = control.lqr(arrays["Phi"], arrays["Gamma"], arrays["Q"], arrays["R"])
-    return Scenario(**arrays, G=G, S=S, M=M,
-                    **{k: checked[k] for k in _STATIC_KEYS})  # fmt: skip
+    return Scenario(**arrays, G=G, S=S, M=M, **{k: checked[k] for k in _STATIC_KEYS})
 
 
 def _random_psd(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -300,12 +312,26 @@ def paper_scenario(
     distance, elevation = channel.sensor_geometry(rng, n)
     g = channel.large_scale_gain(channel.path_loss_db(distance, elevation))
     fields: dict[str, Any] = dict(
-        Phi=Phi, Gamma=Gamma, V=V, Q=0.01 * np.eye(n), R=0.01 * np.eye(n), C=np.eye(n),
-        sigma_w2=np.full(n, 0.1), g=g, p=np.full(n, 0.1),
-        N0=10 ** (-174 / 10) * 1e-3, T=1e-3, eps=1e-5, rho=0.005, B_max=50e3,
-        P1=_random_psd(rng, n), horizon=40, cost_threshold=100.0, unstable_steps=3,
+        Phi=Phi,
+        Gamma=Gamma,
+        V=V,
+        Q=0.01 * np.eye(n),
+        R=0.01 * np.eye(n),
+        C=np.eye(n),
+        sigma_w2=np.full(n, 0.1),
+        g=g,
+        p=np.full(n, 0.1),
+        N0=10 ** (-174 / 10) * 1e-3,
+        T=1e-3,
+        eps=1e-5,
+        rho=0.005,
+        B_max=50e3,
+        P1=_random_psd(rng, n),
+        horizon=40,
+        cost_threshold=100.0,
+        unstable_steps=3,
         signal_variance="innovation",
-    )  # fmt: skip
+    )
     fields.update(overrides)
     return make_scenario(dtype=dtype, **fields)
 
