@@ -1,0 +1,238 @@
+"""Sweeps: a grid over scenario fields, stacked into one pytree, compiled once.
+
+A `Grid` names axes over scenario fields (`AXES`); every grid point becomes a
+validated scenario (on the host, before anything compiles) and the points are
+stacked along a leading axis. Each scheme is then evaluated on all points of
+a chunk by one vmapped, jitted program, with the grid axis sharded over every
+visible device (`jax.sharding.Mesh` + `NamedSharding`; on one host with N
+devices or, after `jax.distributed.initialize()`, over a cluster). Finished
+chunks are written to disk at once, and a rerun with the same grid resumes,
+skipping them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from sc3jax.allocation import get_scheme
+from sc3jax.evaluate import episode_metrics, summarize
+from sc3jax.scenario import Scenario, make_scenario, paper_scenario, stack
+
+Array = jax.Array
+
+
+def _set_g0(d: dict, v: float) -> None:
+    d["g"] = [float(v), *d["g"][1:]]
+
+
+def _set_phi00(d: dict, v: float) -> None:
+    d["Phi"] = [[float(v), *d["Phi"][0][1:]], *d["Phi"][1:]]
+
+
+#: Grid axes: name -> function (scenario dict, value) -> None, editing the dict.
+AXES: dict[str, Callable[[dict, Any], None]] = {
+    "B_max": lambda d, v: d.update(B_max=float(v)),
+    "T": lambda d, v: d.update(T=float(v)),
+    "p": lambda d, v: d.update(p=[float(v)] * len(d["g"])),
+    "p_dbw": lambda d, v: d.update(p=[10 ** (float(v) / 10)] * len(d["g"])),
+    "sigma_w2": lambda d, v: d.update(sigma_w2=[float(v)] * len(d["g"])),
+    "rho": lambda d, v: d.update(rho=float(v)),
+    "g0": _set_g0,
+    "Phi00": _set_phi00,
+}
+#: Axes that choose the built-in scenario rather than edit a field.
+SCENARIO_AXES = ("system", "scenario_seed")
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """Named axes (ordered) over scenario fields, on top of a built-in scenario.
+
+    `axes` maps an axis name (`AXES` or `SCENARIO_AXES`) to its values;
+    `system`, `scenario_seed` and `overrides` define the base scenario
+    (`paper_scenario`); `base_file` replaces it with a scenario JSON file.
+    """
+
+    axes: dict[str, tuple]
+    system: str = "paper"
+    scenario_seed: int = 0
+    overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    base_file: str | None = None
+
+    def __post_init__(self) -> None:
+        for name, values in self.axes.items():
+            if name not in AXES and name not in SCENARIO_AXES:
+                known = sorted([*AXES, *SCENARIO_AXES])
+                raise ValueError(f"grid axis: unknown axis {name!r}; known axes are {known}")
+            if len(values) == 0:
+                raise ValueError(f"grid axis {name!r}: needs at least one value")
+
+    def points(self) -> list[dict[str, Any]]:
+        names = list(self.axes)
+        return [
+            dict(zip(names, combo, strict=True)) for combo in itertools.product(*self.axes.values())
+        ]
+
+    def scenario(self, point: dict[str, Any]) -> Scenario:
+        """The validated scenario of one grid point."""
+        if self.base_file:
+            base = Scenario.from_json(self.base_file).to_dict()
+        else:
+            system = point.get("system", self.system)
+            seed = int(point.get("scenario_seed", self.scenario_seed))
+            base = paper_scenario(scenario_seed=seed, system=system, **self.overrides).to_dict()
+        for name, value in point.items():
+            if name in AXES:
+                AXES[name](base, value)
+        return make_scenario(**base)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"axes": {k: list(v) for k, v in self.axes.items()}, "system": self.system,
+                "scenario_seed": self.scenario_seed, "overrides": self.overrides,
+                "base_file": self.base_file}  # fmt: skip
+
+
+def grid_mesh() -> Mesh:
+    """A 1-D mesh over every visible device (all hosts after jax.distributed.initialize)."""
+    return Mesh(np.array(jax.devices()), ("grid",))
+
+
+def _pad(points: list, size: int) -> list:
+    """Repeat the last point up to `size`, so every chunk has one shape (one compile)."""
+    return points + [points[-1]] * (size - len(points))
+
+
+def shard_stack(scenarios: Sequence[Scenario], mesh: Mesh) -> Scenario:
+    """Stack scenarios and place the leading (grid) axis across the mesh."""
+    stacked = stack(list(scenarios))
+    sharding = NamedSharding(mesh, PartitionSpec("grid"))
+    return jax.device_put(stacked, sharding)
+
+
+def evaluate_stacked(
+    scenarios: Scenario, scheme: str, key: Array, episodes: int
+) -> dict[str, Array]:
+    """Summaries (SPEC §5 metrics) of one scheme on every stacked scenario; same draws."""
+    return _evaluate_stacked(scenarios, get_scheme(scheme), key, episodes)
+
+
+def _evaluate_stacked_impl(scenarios, scheme, key, episodes):
+    one = lambda s: summarize(episode_metrics(s, scheme, key, episodes))  # noqa: E731
+    return jax.vmap(one)(scenarios)
+
+
+_evaluate_stacked = jax.jit(_evaluate_stacked_impl, static_argnames=("scheme", "episodes"))
+
+
+def _rows(points: list[dict], scheme: str, summary: dict[str, np.ndarray], seeds: int) -> list:
+    rows = []
+    for i, point in enumerate(points):
+        row = {**point, "scheme": scheme, "seeds": seeds}
+        row["cost_mean"] = float(summary["cost"][i])
+        row["cost_ci95"] = float(summary["cost_ci95"][i])
+        for name in ("state_cost", "input_cost", "throughput", "diverged", "nonfinite",
+                     "expected_cost"):  # fmt: skip
+            row[name] = float(summary[name][i])
+        for k, share in enumerate(summary["bandwidth_share"][i]):
+            row[f"share_{k}"] = float(share)
+        rows.append(row)
+    return rows
+
+
+def _fingerprint(payload: dict) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def run_sweep(
+    grid: Grid,
+    schemes: Sequence[str],
+    out_dir: str | Path,
+    *,
+    seed: int = 0,
+    episodes: int = 1000,
+    chunk_size: int = 8,
+    stop_after_chunks: int | None = None,
+    progress: bool = True,
+    drl: Callable[[list[dict], Scenario, Array], list[dict]] | None = None,
+) -> list[dict]:
+    """Evaluate `schemes` on every grid point; returns rows (one per point and scheme).
+
+    Chunks of `chunk_size` points are evaluated as one sharded program per
+    scheme; each finished chunk goes to `out_dir/chunks/` at once, and a rerun
+    with the same grid and settings skips finished chunks. `stop_after_chunks`
+    stops early (to test resuming). `drl(points, scenarios, key) -> rows`
+    trains and evaluates agents on a chunk when "drl" is among the schemes.
+    """
+    for name in schemes:
+        if name != "drl":
+            get_scheme(name)
+    if "drl" in schemes and drl is None:
+        raise ValueError("schemes: 'drl' needs a trainer (use sc3jax.sweep.drl_runner)")
+    points = grid.points()
+    scenarios = [grid.scenario(p) for p in points]  # validates every point before compiling
+    out_dir = Path(out_dir)
+    chunk_dir = out_dir / "chunks"
+    chunk_dir.mkdir(parents=True, exist_ok=True)
+    fingerprint = _fingerprint({"grid": grid.to_dict(), "schemes": list(schemes), "seed": seed,
+                                "episodes": episodes, "chunk_size": chunk_size})  # fmt: skip
+    mesh = grid_mesh()
+    chunk_size = math.ceil(chunk_size / mesh.size) * mesh.size  # divides over the devices
+    key = jax.random.PRNGKey(seed)
+    num_chunks = math.ceil(len(points) / chunk_size)
+    rows: list[dict] = []
+    iterator = range(num_chunks)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc="sweep chunks", unit="chunk")
+    done_now = 0
+    for c in iterator:
+        path = chunk_dir / f"chunk_{c:04d}.json"
+        if path.exists():
+            saved = json.loads(path.read_text())
+            if saved.get("fingerprint") == fingerprint:
+                rows += saved["rows"]
+                continue
+        if stop_after_chunks is not None and done_now >= stop_after_chunks:
+            break
+        chunk_points = points[c * chunk_size : (c + 1) * chunk_size]
+        chunk_scn = scenarios[c * chunk_size : (c + 1) * chunk_size]
+        padded = _pad(chunk_scn, chunk_size)
+        stacked = shard_stack(padded, mesh)
+        chunk_rows = []
+        for name in schemes:
+            if name == "drl":
+                chunk_rows += drl(chunk_points, stacked, key)
+                continue
+            summary = jax.device_get(evaluate_stacked(stacked, name, key, episodes))
+            chunk_rows += _rows(chunk_points, name, summary, seeds=1)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"fingerprint": fingerprint, "rows": chunk_rows}))
+        tmp.replace(path)  # atomic: a killed run never leaves a half-written chunk
+        rows += chunk_rows
+        done_now += 1
+    return rows
+
+
+def write_csv(rows: list[dict], path: str | Path) -> None:
+    """Rows as CSV (columns: grid axes, scheme, seeds, metrics, per-sensor shares)."""
+    import csv
+
+    columns: list[str] = []
+    for row in rows:
+        columns += [k for k in row if k not in columns]
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
