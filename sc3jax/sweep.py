@@ -184,10 +184,10 @@ def run_sweep(
     out_dir = Path(out_dir)
     chunk_dir = out_dir / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
-    fingerprint = _fingerprint({"grid": grid.to_dict(), "schemes": list(schemes), "seed": seed,
-                                "episodes": episodes, "chunk_size": chunk_size})  # fmt: skip
     mesh = grid_mesh()
     chunk_size = math.ceil(chunk_size / mesh.size) * mesh.size  # divides over the devices
+    fingerprint = _fingerprint({"grid": grid.to_dict(), "schemes": list(schemes), "seed": seed,
+                                "episodes": episodes, "chunk_size": chunk_size})  # fmt: skip
     key = jax.random.PRNGKey(seed)
     num_chunks = math.ceil(len(points) / chunk_size)
     rows: list[dict] = []
