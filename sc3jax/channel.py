@@ -72,7 +72,9 @@ def q_inverse(eps: Array | float) -> Array:
 def snr(B: Array, h2: Array, p: Array, N0: Array) -> Array:
     """γ_k = |h_k|² p_k / (B_k N0); +inf-free: a zero bandwidth gives γ = 0."""
     B_safe = jnp.where(B > 0, B, 1.0)
-    return jnp.where(B > 0, h2 * p / (B_safe * N0), 0.0)
+    # (h2 p / N0) / B, not h2 p / (B N0): B N0 ~ 1e-21 and its square (in the
+    # derivative) underflows float32, which made d gamma / dB = -inf.
+    return jnp.where(B > 0, (h2 * p / N0) / B_safe, 0.0)
 
 
 def fbl_rate(B: Array, h2: Array, p: Array, N0: Array, T: Array, eps: Array) -> Array:
@@ -86,10 +88,13 @@ def fbl_rate(B: Array, h2: Array, p: Array, N0: Array, T: Array, eps: Array) -> 
     """
     positive = B > 0
     B_safe = jnp.where(positive, B, 1.0)
-    gamma = h2 * p / (B_safe * N0)
-    shannon = B_safe * jnp.log2(1 + gamma)
+    gamma = (h2 * p / N0) / B_safe  # not h2 p / (B N0): see `snr` (float32 gradients)
+    shannon = B_safe * jnp.log1p(gamma) * LOG2E  # log1p: exact at tiny γ in float32
     V = -jnp.expm1(-2 * jnp.log1p(gamma)) * LOG2E**2  # 1 − (1+γ)^{-2}, accurate at small γ
-    rate = shannon - jnp.sqrt(B_safe * V / T) * q_inverse(eps) + jnp.log2(B_safe * T) / (2 * T)
+    disp = B_safe * V / T
+    # sqrt'(0) = inf would give a NaN gradient where h = 0 (V = 0)
+    disp_sqrt = jnp.where(disp > 0, jnp.sqrt(jnp.where(disp > 0, disp, 1.0)), 0.0)
+    rate = shannon - disp_sqrt * q_inverse(eps) + jnp.log2(B_safe * T) / (2 * T)
     rate = jnp.clip(rate, 0.0, shannon)
     return jnp.where(positive, rate, 0.0)
 

@@ -65,6 +65,7 @@ PHI3 = np.array(
         [0.0, 0.0, 0.0, 1.5],
     ]
 )
+_lqr = jax.jit(control.lqr)  # compiled once per shape: scenario construction stays cheap
 SYSTEMS = ("paper", "phi2", "phi3", "decoupled", "k10")
 #: Spectral radius the random K = n = 10 system is scaled to (see `paper_scenario`).
 K10_SPECTRAL_RADIUS = 1.1
@@ -267,7 +268,7 @@ def make_scenario(dtype: Any = None, **fields: Any) -> Scenario:
     checked = validate(**fields)
     dtype = dtype or jnp.zeros(()).dtype
     arrays = {k: jnp.asarray(checked[k], dtype=dtype) for k in _ARRAY_KEYS}
-    G, S, M = control.lqr(arrays["Phi"], arrays["Gamma"], arrays["Q"], arrays["R"])
+    G, S, M = _lqr(arrays["Phi"], arrays["Gamma"], arrays["Q"], arrays["R"])
     return Scenario(**arrays, G=G, S=S, M=M, **{k: checked[k] for k in _STATIC_KEYS})
 
 
