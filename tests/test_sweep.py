@@ -1,0 +1,94 @@
+"""Sweep engine: grid == single runs, fake multi-device == one device, resume."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from sc3jax.evaluate import evaluate
+from sc3jax.sweep import Grid, run_sweep, write_csv
+
+EPISODES = 64
+GRID = Grid(axes={"B_max": (40e3, 60e3), "sigma_w2": (0.1, 0.5)})
+
+
+def test_grid_points_and_validation():
+    assert len(GRID.points()) == 4
+    assert GRID.points()[1] == {"B_max": 40e3, "sigma_w2": 0.5}
+    with pytest.raises(ValueError, match="unknown axis"):
+        Grid(axes={"bandwidth": (1.0,)})
+    with pytest.raises(ValueError, match="B_max"):
+        run_sweep(Grid(axes={"B_max": (-1.0,)}), ["equal"], "unused", progress=False)
+    with pytest.raises(ValueError, match="known schemes"):
+        run_sweep(GRID, ["nope"], "unused", progress=False)
+
+
+def test_axes_edit_the_right_fields():
+    g = Grid(axes={"g0": (1e-12,), "Phi00": (0.7,), "p_dbw": (-20.0,)})
+    s = g.scenario(g.points()[0])
+    assert float(s.g[0]) == pytest.approx(1e-12) and float(s.Phi[0, 0]) == pytest.approx(0.7)
+    np.testing.assert_allclose(s.p, 0.01, rtol=1e-6)
+    ref = Grid(axes={"B_max": (50e3,)}).scenario({"B_max": 50e3})
+    np.testing.assert_allclose(s.g[1:], ref.g[1:])
+    assert not np.allclose(s.G, ref.G)  # LQR re-derived for the edited Φ
+
+
+def test_grid_equals_single_runs(tmp_path):
+    rows = run_sweep(GRID, ["equal", "sensing"], tmp_path, episodes=EPISODES, chunk_size=3,
+                     progress=False)  # fmt: skip
+    assert len(rows) == 8
+    key = jax.random.PRNGKey(0)
+    for row in rows:
+        point = {k: row[k] for k in GRID.axes}
+        single = evaluate(GRID.scenario(point), row["scheme"], key, episodes=EPISODES)
+        np.testing.assert_allclose(row["cost_mean"], single.cost_mean, rtol=1e-5)
+        np.testing.assert_allclose(row["diverged"], single.diverged)
+        np.testing.assert_allclose(
+            [row[f"share_{k}"] for k in range(4)], single.bandwidth_share, rtol=1e-5
+        )
+
+
+def test_resume_after_interruption(tmp_path):
+    kw = dict(episodes=EPISODES, chunk_size=1, progress=False)
+    full = run_sweep(GRID, ["equal"], tmp_path / "a", **kw)
+    partial = run_sweep(GRID, ["equal"], tmp_path / "b", stop_after_chunks=1, **kw)
+    assert len(partial) == 1
+    resumed = run_sweep(GRID, ["equal"], tmp_path / "b", **kw)
+    write_csv(full, tmp_path / "a.csv")
+    write_csv(resumed, tmp_path / "b.csv")
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+    # A changed setting does not reuse stale chunks.
+    other = run_sweep(GRID, ["equal"], tmp_path / "b", seed=1, **kw)
+    assert other != resumed
+
+
+def test_four_fake_devices_equal_one(tmp_path):
+    script = textwrap.dedent(f"""
+        import json, jax
+        from sc3jax.sweep import Grid, run_sweep
+        grid = Grid(axes={{"B_max": (40e3, 60e3), "sigma_w2": (0.1, 0.5)}})
+        rows = run_sweep(grid, ["equal"], {str(tmp_path)!r} + "/d" + str(jax.device_count()),
+                         episodes={EPISODES}, chunk_size=4, progress=False)
+        print(json.dumps([jax.device_count(), rows]))
+    """)
+    out = {}
+    for n in (1, 4):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}",
+               "JAX_PLATFORMS": "cpu"}  # fmt: skip
+        res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                             text=True, check=True)  # fmt: skip
+        count, rows = json.loads(res.stdout.strip().splitlines()[-1])
+        assert count == n
+        out[n] = rows
+    for a, b in zip(out[1], out[4], strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            if isinstance(a[k], float):
+                np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=k)
+            else:
+                assert a[k] == b[k]
