@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -109,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Before JAX starts (it is imported lazily): single-threaded Eigen is several times
+    # faster for the loop's tiny batched matrix products on CPU; a user's flag wins.
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

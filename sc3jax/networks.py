@@ -1,0 +1,147 @@
+"""Actor-critic networks of the PPO agent (SPEC §4; paper §IV-A, Fig. 3).
+
+Two architectures, picked by `PPOConfig.network`:
+
+- ``"three_path"`` (the paper's, Fig. 3): one Dense(64)+tanh path per
+  observation group of `env.Observation` (channel, x̂, P); concatenate;
+  Dense(64)+tanh; a residual block y = tanh(x + Dense(64)(tanh(Dense(64)(x))));
+  this shared trunk feeds the actor head Dense(64)-tanh-Dense(64)-tanh-Dense(K)
+  (the Gaussian mean) and the critic head Dense(64)-tanh-Dense(64)-tanh-Dense(1).
+- ``"mlp"`` (the baseline, Stable-Baselines3's default `MlpPolicy`): the groups
+  concatenated, then separate actor and critic MLPs, each Dense(64)-tanh-
+  Dense(64)-tanh, with the same Dense(K) / Dense(1) output layers.
+
+Both carry a state-independent log-std parameter ``log_std`` (K,) initialised
+to 0 (diagonal Gaussian policy), and use SB3's orthogonal initialisation: gain
+√2 for every hidden layer (feature extractor included), 0.01 for the policy
+head, 1 for the value head, zero biases.
+
+Parameters are the Flax variables pytree ``{"params": {...}}`` returned by
+`init_params`; `apply` maps (params, observation) to (mean, log_std, value).
+Leading batch axes of the observation are kept (mean (..., K), value (...)).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from sc3jax.env import Observation
+
+Array = jax.Array
+Params = Any
+
+NETWORKS = ("three_path", "mlp")
+HIDDEN = 64
+HIDDEN_GAIN = math.sqrt(2.0)
+POLICY_GAIN = 0.01
+VALUE_GAIN = 1.0
+
+
+def _dense(features: int, gain: float, name: str | None = None) -> nn.Dense:
+    """Dense layer with orthogonal(gain) kernel and zero bias (SB3 `ortho_init`)."""
+    return nn.Dense(
+        features,
+        kernel_init=nn.initializers.orthogonal(gain),
+        bias_init=nn.initializers.zeros,
+        name=name,
+    )
+
+
+class _Head(nn.Module):
+    """Dense(h)-tanh-…-Dense(h)-tanh-Dense(out) with SB3 gains."""
+
+    hidden: Sequence[int]
+    out: int
+    out_gain: float
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        for i, h in enumerate(self.hidden):
+            x = jnp.tanh(_dense(h, HIDDEN_GAIN, name=f"hidden_{i}")(x))
+        return _dense(self.out, self.out_gain, name="out")(x)
+
+
+class ResidualBlock(nn.Module):
+    """y = tanh(x + Dense(h)(tanh(Dense(h)(x)))) (paper Fig. 3, SPEC §4)."""
+
+    features: int = HIDDEN
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        y = jnp.tanh(_dense(self.features, HIDDEN_GAIN, name="dense_0")(x))
+        return jnp.tanh(x + _dense(self.features, HIDDEN_GAIN, name="dense_1")(y))
+
+
+class ThreePathActorCritic(nn.Module):
+    """The paper's three-path feature extractor with shared trunk (SPEC §4)."""
+
+    action_dim: int
+    hidden: int = HIDDEN
+
+    @nn.compact
+    def __call__(self, obs: Observation) -> tuple[Array, Array, Array]:
+        h = self.hidden
+        paths = [
+            jnp.tanh(_dense(h, HIDDEN_GAIN, name=f"path_{name}")(x))
+            for name, x in zip(Observation._fields, obs, strict=True)
+        ]
+        x = jnp.tanh(_dense(h, HIDDEN_GAIN, name="merge")(jnp.concatenate(paths, axis=-1)))
+        x = ResidualBlock(h, name="residual")(x)
+        mean = _Head((h, h), self.action_dim, POLICY_GAIN, name="actor")(x)
+        value = _Head((h, h), 1, VALUE_GAIN, name="critic")(x)[..., 0]
+        log_std = self.param("log_std", nn.initializers.zeros, (self.action_dim,))
+        return mean, log_std, value
+
+
+class MLPActorCritic(nn.Module):
+    """SB3 `MlpPolicy`: concatenated groups, separate 64-64 tanh actor and critic MLPs."""
+
+    action_dim: int
+    hidden: int = HIDDEN
+
+    @nn.compact
+    def __call__(self, obs: Observation) -> tuple[Array, Array, Array]:
+        x = jnp.concatenate(list(obs), axis=-1)
+        h = self.hidden
+        mean = _Head((h, h), self.action_dim, POLICY_GAIN, name="actor")(x)
+        value = _Head((h, h), 1, VALUE_GAIN, name="critic")(x)[..., 0]
+        log_std = self.param("log_std", nn.initializers.zeros, (self.action_dim,))
+        return mean, log_std, value
+
+
+def make_network(network: str, action_dim: int, hidden: int = HIDDEN) -> nn.Module:
+    """The Flax module for `network` in NETWORKS."""
+    if network == "three_path":
+        return ThreePathActorCritic(action_dim, hidden)
+    if network == "mlp":
+        return MLPActorCritic(action_dim, hidden)
+    raise ValueError(f"network: must be one of {NETWORKS}, got {network!r}")
+
+
+def dummy_observation(sizes: Sequence[int], dtype: Any = jnp.float32) -> Observation:
+    """A zero observation with group sizes (K, n, n(n+1)/2) (see `env.observation_sizes`)."""
+    return Observation(*(jnp.zeros((s,), dtype) for s in sizes))
+
+
+def init_params(
+    key: Array, network: str, sizes: Sequence[int], action_dim: int, hidden: int = HIDDEN
+) -> Params:
+    """Initial parameters (Flax variables pytree) for observation group sizes `sizes`."""
+    return make_network(network, action_dim, hidden).init(key, dummy_observation(sizes))
+
+
+def apply(
+    params: Params, obs: Observation, network: str, action_dim: int, hidden: int = HIDDEN
+) -> tuple[Array, Array, Array]:
+    """(mean (..., K), log_std (K,), value (...)) of the policy at `obs`."""
+    return make_network(network, action_dim, hidden).apply(params, obs)
+
+
+def num_params(params: Params) -> int:
+    return sum(int(x.size) for x in jax.tree.leaves(params))

@@ -1,0 +1,136 @@
+"""Actor-critic networks (SPEC §4, paper Fig. 3)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sc3jax import env, networks
+from sc3jax import scenario as sc
+
+SIZES = (4, 4, 10)
+K = 4
+# Jitted (one compile each) rather than op-by-op: keeps the suite fast.
+init_params = jax.jit(networks.init_params, static_argnums=(1, 2, 3))
+apply = jax.jit(networks.apply, static_argnums=(2, 3))
+
+
+def _obs(batch: tuple[int, ...] = ()) -> env.Observation:
+    key = jax.random.key(1)
+    return env.Observation(
+        *(
+            jax.random.normal(k, batch + (s,))
+            for k, s in zip(jax.random.split(key, 3), SIZES, strict=True)
+        )
+    )
+
+
+def _kernels(params, name):
+    return params["params"][name]
+
+
+def _singular_values(W) -> np.ndarray:
+    return np.linalg.svd(np.asarray(W, np.float64), compute_uv=False)
+
+
+@pytest.mark.parametrize("network", networks.NETWORKS)
+@pytest.mark.parametrize("batch", [(), (7,), (3, 5)])
+def test_output_shapes(network, batch):
+    params = init_params(jax.random.key(0), network, SIZES, K)
+    mean, log_std, value = apply(params, _obs(batch), network, K)
+    assert mean.shape == batch + (K,)
+    assert log_std.shape == (K,)
+    assert value.shape == batch
+    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(value))
+
+
+def test_three_path_param_tree():
+    params = init_params(jax.random.key(0), "three_path", SIZES, K)
+    p = params["params"]
+    assert set(p) == {
+        "path_channel", "path_xhat", "path_cov", "merge", "residual", "actor", "critic", "log_std",
+    }  # fmt: skip
+    for name, fan_in in zip(("path_channel", "path_xhat", "path_cov"), SIZES, strict=True):
+        assert p[name]["kernel"].shape == (fan_in, 64)
+    assert p["merge"]["kernel"].shape == (3 * 64, 64)
+    assert set(p["residual"]) == {"dense_0", "dense_1"}
+    assert p["residual"]["dense_0"]["kernel"].shape == (64, 64)
+    for head, out in (("actor", K), ("critic", 1)):
+        assert set(p[head]) == {"hidden_0", "hidden_1", "out"}
+        assert p[head]["hidden_0"]["kernel"].shape == (64, 64)
+        assert p[head]["out"]["kernel"].shape == (64, out)
+    # It is a plain pytree (jit/vmap/optax friendly).
+    leaves = jax.tree.leaves(params)
+    assert all(isinstance(x, jax.Array) for x in leaves)
+    assert networks.num_params(params) == sum(x.size for x in leaves)
+
+
+def test_mlp_param_tree_sb3_like():
+    params = init_params(jax.random.key(0), "mlp", SIZES, K)
+    p = params["params"]
+    assert set(p) == {"actor", "critic", "log_std"}
+    assert p["actor"]["hidden_0"]["kernel"].shape == (sum(SIZES), 64)
+    assert p["critic"]["out"]["kernel"].shape == (64, 1)
+
+
+@pytest.mark.parametrize("network", networks.NETWORKS)
+def test_orthogonal_init_gains_and_zero_biases(network):
+    params = init_params(jax.random.key(3), network, SIZES, K)
+    p = params["params"]
+    np.testing.assert_array_equal(p["log_std"], np.zeros(K))
+    for path, leaf in jax.tree_util.tree_leaves_with_path(p):
+        names = [k.key for k in path]
+        if names[-1] == "bias":
+            np.testing.assert_array_equal(leaf, 0.0)
+        if names[-1] != "kernel":
+            continue
+        sv = _singular_values(leaf)
+        if names[0] == "actor" and names[1] == "out":
+            gain = 0.01
+        elif names[0] == "critic" and names[1] == "out":
+            gain = 1.0
+        else:
+            gain = np.sqrt(2.0)
+        # Orthogonal (semi-orthogonal for non-square kernels) times the gain.
+        np.testing.assert_allclose(sv, gain, rtol=1e-4, err_msg="/".join(names))
+    assert np.abs(p["actor"]["out"]["kernel"]).max() < 0.01
+
+
+def test_initial_policy_is_near_equal_split():
+    """Policy head gain 0.01: the initial mean action is ≈ 0, i.e. ≈ equal allocation."""
+    params = init_params(jax.random.key(0), "three_path", SIZES, K)
+    s = sc.paper_scenario()
+    reset = jax.jit(jax.vmap(env.reset, (0, None)))
+    _, obs = reset(jax.random.split(jax.random.key(0), 64), s)
+    mean, _, _ = apply(params, obs, "three_path", K)
+    assert np.abs(mean).max() < 0.1
+
+
+def test_residual_block_formula():
+    block = networks.ResidualBlock(8)
+    x = jax.random.normal(jax.random.key(0), (5, 8))
+    v = block.init(jax.random.key(1), x)
+    d0, d1 = v["params"]["dense_0"], v["params"]["dense_1"]
+    inner = jnp.tanh(x @ d0["kernel"] + d0["bias"])
+    expect = jnp.tanh(x + inner @ d1["kernel"] + d1["bias"])
+    np.testing.assert_allclose(block.apply(v, x), expect, rtol=1e-6, atol=1e-6)
+
+
+def test_three_path_uses_each_group_through_its_own_path():
+    """Zeroing one path's kernel removes exactly that group's influence."""
+    params = init_params(jax.random.key(0), "three_path", SIZES, K)
+    p = jax.tree.map(lambda x: x, params)
+    p["params"]["path_xhat"]["kernel"] = jnp.zeros_like(p["params"]["path_xhat"]["kernel"])
+    o1 = _obs((3,))
+    o2 = o1._replace(xhat=o1.xhat + 5.0)
+    m1, _, v1 = apply(p, o1, "three_path", K)
+    m2, _, v2 = apply(p, o2, "three_path", K)
+    np.testing.assert_allclose(m1, m2)
+    np.testing.assert_allclose(v1, v2)
+    m3, _, _ = apply(params, o2, "three_path", K)
+    assert not np.allclose(m1, m3)
+
+
+def test_unknown_network():
+    with pytest.raises(ValueError, match="network"):
+        networks.make_network("cnn", K)
