@@ -58,6 +58,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -100,6 +101,7 @@ class PPOConfig:
     reward_scale: float = 1.0
     normalize_obs: bool = False
     obs_clip: float = 10.0  # SB3 VecNormalize clip_obs
+    progress_every: int = 0  # host progress line every N updates (0: silent), see _report_progress
 
     def __post_init__(self) -> None:
         def check(ok: bool, name: str, rule: str) -> None:
@@ -118,6 +120,11 @@ class PPOConfig:
                 name,
                 "must be an int >= 1",
             )
+        check(
+            is_int(self.progress_every) and self.progress_every >= 0,
+            "progress_every",
+            "must be an int >= 0",
+        )
         for name in ("anneal_lr", "normalize_advantages", "normalize_obs"):
             check(isinstance(getattr(self, name), bool), name, "must be a bool")
         for name in (
@@ -369,6 +376,35 @@ def as_typed_key(key: Array) -> Array:
     return jax.random.wrap_key_data(key)
 
 
+class _Progress:
+    """Host-side display state of the progress line (first report time, last print)."""
+
+    start: float = 0.0
+    start_steps: float = 0.0
+    last: float = 0.0
+
+
+def _report_progress(update: Array, env_steps: Array, cost: Array, every: int, total: int) -> None:
+    """Print `steps/total, steps/s, mean cost`, at most every 2 s (via jax.debug.callback).
+
+    The rate counts from the first report, so compilation is not in it. Under
+    `train_many` the values arrive batched over agents: their mean is shown.
+    """
+    import time
+
+    now = time.perf_counter()
+    steps = float(np.mean(env_steps))
+    if int(np.max(update)) <= every:
+        _Progress.start, _Progress.start_steps, _Progress.last = now, steps, 0.0
+    if now - _Progress.last < 2.0 and steps < total:
+        return
+    _Progress.last = now
+    rate = (steps - _Progress.start_steps) / max(now - _Progress.start, 1e-9)
+    rate_text = f"{rate:>8.0f} steps/s" if steps > _Progress.start_steps else " " * 16
+    print(f"[ppo] {steps:>9.0f}/{total} env-steps  {rate_text}  "
+          f"mean cost {float(np.nanmean(cost)):.4g}", flush=True)  # fmt: skip
+
+
 def init_state(key: Array, scenario: Scenario, config: PPOConfig) -> TrainState:
     """Fresh network (SPEC §4 init), optimiser, observation stats and `num_envs` reset envs."""
     K, N = scenario.num_sensors, config.num_envs
@@ -518,6 +554,19 @@ def update_step(
         env_steps=(state.update + 1) * config.batch_size,
     )
     state = state.replace(params=params, opt_state=opt_state, key=key, update=state.update + 1)
+    if config.progress_every:
+        jax.lax.cond(
+            (state.update % config.progress_every == 0) | (state.update == config.num_updates),
+            lambda: jax.debug.callback(
+                _report_progress,
+                state.update,
+                metrics["env_steps"],
+                metrics["cost"],
+                config.progress_every,
+                config.total_steps,
+            ),  # fmt: skip
+            lambda: None,
+        )
     return state, metrics
 
 
