@@ -88,7 +88,8 @@ def fbl_rate(B: Array, h2: Array, p: Array, N0: Array, T: Array, eps: Array) -> 
     """
     positive = B > 0
     B_safe = jnp.where(positive, B, 1.0)
-    gamma = (h2 * p / N0) / B_safe  # not h2 p / (B N0): see `snr` (float32 gradients)
+    # not h2 p / (B N0): see `snr`; capped so that a float32 B ~ 1e-33 Hz cannot give γ = inf
+    gamma = jnp.minimum((h2 * p / N0) / B_safe, 1e30)
     shannon = B_safe * jnp.log1p(gamma) * LOG2E  # log1p: exact at tiny γ in float32
     V = -jnp.expm1(-2 * jnp.log1p(gamma)) * LOG2E**2  # 1 − (1+γ)^{-2}, accurate at small γ
     disp = B_safe * V / T

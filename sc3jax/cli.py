@@ -77,6 +77,103 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_metrics_csv(path: Path, metrics: dict) -> None:
+    import csv
+
+    import numpy as np
+
+    names = sorted(metrics)
+    arrays = {k: np.asarray(v) for k, v in metrics.items()}
+    seeds, updates = arrays[names[0]].shape
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["seed", "update", *names])
+        for i in range(seeds):
+            for u in range(updates):
+                writer.writerow([i, u + 1, *(float(arrays[k][i, u]) for k in names)])
+
+
+def _plot_learning_curve(path: Path, metrics: dict, baselines: list) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    steps = np.asarray(metrics["env_steps"])
+    cost = np.asarray(metrics["cost"])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for i in range(cost.shape[0]):
+        ax.plot(steps[i], cost[i], lw=1.2, label=f"PPO seed {i} (training rollouts)")
+    for r in baselines:
+        ax.axhline(r.cost_mean, ls="--", lw=0.9, color="gray")
+        ax.text(steps.max(), r.cost_mean, f" {r.scheme}", va="center", fontsize=7)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("mean LQR cost per cycle")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import jax
+
+    from sc3jax import checkpoint, ppo
+    from sc3jax.allocation import get_scheme
+    from sc3jax.evaluate import evaluate, evaluate_agent, format_table, pooled
+
+    for name in args.baselines:
+        get_scheme(name)
+    if args.seeds < 1:
+        raise ValueError(f"seeds: must be >= 1, got {args.seeds}")
+    preset = ppo.PRESETS[args.preset]
+    config = ppo.PPOConfig(**{**preset, **{k: v for k, v in {
+        "total_steps": args.total_steps, "num_envs": args.num_envs, "num_steps": args.num_steps,
+        "minibatch_size": args.minibatch_size, "reward": args.reward,
+        "reward_scale": args.reward_scale, "normalize_obs": args.normalize_obs,
+        "network": args.network, "progress_every": 0 if args.quiet else 1,
+    }.items() if v is not None}})  # fmt: skip
+    scenario = _scenario(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    keys = jax.random.split(jax.random.key(args.seed), args.seeds)
+    start = time.perf_counter()
+    states, metrics = ppo.train_many(keys, scenario, config)
+    jax.block_until_ready(states)
+    train_seconds = time.perf_counter() - start
+    print(f"trained {args.seeds} agent(s), {config.total_steps} steps each, in "
+          f"{train_seconds:.1f} s (compile included)")  # fmt: skip
+    checkpoint.save(out / "checkpoint", states, config, scenario)
+    metrics = jax.device_get(metrics)
+    _write_metrics_csv(out / "metrics.csv", metrics)
+
+    eval_key = jax.random.PRNGKey(args.eval_seed)
+    agents = [
+        evaluate_agent(scenario, checkpoint.seed_state(states, i), config, eval_key,
+                       episodes=args.episodes, name=f"drl_seed{i}")
+        for i in range(args.seeds)
+    ]  # fmt: skip
+    baselines = [evaluate(scenario, n, eval_key, episodes=args.episodes) for n in args.baselines]
+    results = [pooled("drl", agents), *agents, *baselines]
+    _plot_learning_curve(out / "learning_curve.png", metrics, baselines)
+    title = (f"B_max = {float(scenario.B_max) / 1e3:g} kHz, {args.episodes} evaluation episodes"
+             f" x {scenario.horizon} cycles (eval seed {args.eval_seed})")  # fmt: skip
+    print(format_table(results, title))
+    run_config = {"command": "train", "ppo": dataclasses.asdict(config), "preset": args.preset,
+                  "seeds": args.seeds, "seed": args.seed, "eval_seed": args.eval_seed,
+                  "episodes": args.episodes, "train_seconds": train_seconds,
+                  "scenario_file": args.scenario, "system": args.system,
+                  "scenario_seed": args.scenario_seed}  # fmt: skip
+    _write_json(str(out / "evaluation.json"), run_config, scenario, results)
+    print(f"wrote {out}/: checkpoint/, metrics.csv, learning_curve.png, evaluation.json")
+    return 0
+
+
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     from sc3jax.scenario import SYSTEMS
 
@@ -106,6 +203,28 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out", metavar="FILE.json", help="write results with config and scenario")
     ev.set_defaults(func=cmd_evaluate)
+
+    tr = sub.add_parser("train", help="train PPO agents, then evaluate them next to the baselines")
+    _add_scenario_args(tr)
+    tr.add_argument("--preset", default="paper", choices=("paper", "tuned"),
+                    help="paper: SPEC §4 exactly; tuned: + expected reward, reward scale 0.1, "
+                         "observation normalisation")  # fmt: skip
+    tr.add_argument("--total-steps", type=int, help="env steps per agent (default 4e5)")
+    tr.add_argument("--num-envs", type=int, help="parallel environments (default 1)")
+    tr.add_argument("--num-steps", type=int, help="steps per env per update (default 2048)")
+    tr.add_argument("--minibatch-size", type=int, help="default 256")
+    tr.add_argument("--seeds", type=int, default=1, help="agents trained at once (vmapped)")
+    tr.add_argument("--seed", type=int, default=0, help="training seed")
+    tr.add_argument("--reward", choices=("sampled", "expected"), help="training signal")
+    tr.add_argument("--reward-scale", type=float)
+    tr.add_argument("--normalize-obs", action=argparse.BooleanOptionalAction, default=None)
+    tr.add_argument("--network", choices=("three_path", "mlp"))
+    tr.add_argument("--episodes", type=int, default=1000, help="evaluation episodes")
+    tr.add_argument("--eval-seed", type=int, default=0)
+    tr.add_argument("--baselines", nargs="+", default=list(BASELINES), metavar="NAME")
+    tr.add_argument("--quiet", action="store_true", help="no progress lines")
+    tr.add_argument("--out", default="runs/train", metavar="DIR")
+    tr.set_defaults(func=cmd_train)
     return parser
 
 

@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sc3jax import env
-from sc3jax.allocation import Scheme, get_scheme
+from sc3jax import env, ppo
+from sc3jax.allocation import Scheme, get_scheme, policy_scheme
 from sc3jax.scenario import Scenario
 
 Array = jax.Array
@@ -120,18 +120,15 @@ def _evaluate_jit(scenario: Scenario, scheme: Scheme, key: Array, episodes: int)
     return summarize(metrics), metrics["cost"]
 
 
-def evaluate(
-    scenario: Scenario, scheme: str | Scheme, key: Array, episodes: int = 1000, name: str = ""
-) -> EvalResult:
-    """Evaluate one scheme (a registered name or a `Scheme` function) over `episodes`
-    full-horizon episodes; same `key` → same random draws for every scheme."""
+def _check_episodes(episodes: int) -> None:
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 2:
         raise ValueError(f"episodes: must be an integer >= 2, got {episodes!r}")
-    fn = get_scheme(scheme) if isinstance(scheme, str) else scheme
-    summary, episode_cost = _evaluate_jit(scenario, fn, key, episodes)
+
+
+def _result(name: str, summary: dict, episode_cost: Array, episodes: int) -> EvalResult:
     summary = jax.device_get(summary)
     return EvalResult(
-        scheme=name or (scheme if isinstance(scheme, str) else getattr(fn, "__name__", "scheme")),
+        scheme=name,
         cost_mean=float(summary["cost"]),
         cost_ci95=float(summary["cost_ci95"]),
         state_cost=float(summary["state_cost"]),
@@ -144,6 +141,40 @@ def evaluate(
         episodes=episodes,
         episode_cost=np.asarray(episode_cost),
     )
+
+
+def evaluate(
+    scenario: Scenario, scheme: str | Scheme, key: Array, episodes: int = 1000, name: str = ""
+) -> EvalResult:
+    """Evaluate one scheme (a registered name or a `Scheme` function) over `episodes`
+    full-horizon episodes; same `key` → same random draws for every scheme."""
+    _check_episodes(episodes)
+    fn = get_scheme(scheme) if isinstance(scheme, str) else scheme
+    summary, episode_cost = _evaluate_jit(scenario, fn, key, episodes)
+    label = name or (scheme if isinstance(scheme, str) else getattr(fn, "__name__", "scheme"))
+    return _result(label, summary, episode_cost, episodes)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "episodes"))
+def _evaluate_agent_jit(scenario, state, config, key, episodes):
+    scheme = policy_scheme(ppo.make_actor(state, config))
+    metrics = episode_metrics(scenario, scheme, key, episodes)
+    return summarize(metrics), metrics["cost"]
+
+
+def evaluate_agent(
+    scenario: Scenario,
+    state: ppo.TrainState,
+    config: ppo.PPOConfig,
+    key: Array,
+    episodes: int = 1000,
+    name: str = "drl",
+) -> EvalResult:
+    """Evaluate a trained PPO agent as scheme `drl` (deterministic mean action, SPEC §3);
+    the parameters are an argument, so agents of one config share one compilation."""
+    _check_episodes(episodes)
+    summary, episode_cost = _evaluate_agent_jit(scenario, state, config, key, episodes)
+    return _result(name, summary, episode_cost, episodes)
 
 
 def pooled(name: str, results: list[EvalResult]) -> EvalResult:

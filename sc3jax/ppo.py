@@ -73,6 +73,15 @@ REWARDS = ("sampled", "expected")
 LOG_2PI = math.log(2 * math.pi)
 
 
+#: Named configurations: "paper" is SPEC §4 as it stands; "tuned" adds the training-signal
+#: options that measured best at 50 kHz (expected-cost reward, reward scale 0.1, observation
+#: normalisation: mean cost ≈ 3.05 vs ≈ 3.8–4.1 for "paper", see experiments/ppo_quality.py).
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "tuned": {"reward": "expected", "reward_scale": 0.1, "normalize_obs": True},
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
     """PPO hyperparameters (SPEC §4: paper Table II, SB3 defaults elsewhere).

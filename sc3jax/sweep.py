@@ -13,6 +13,7 @@ skipping them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -22,10 +23,12 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from sc3jax.allocation import get_scheme
+from sc3jax import ppo
+from sc3jax.allocation import get_scheme, policy_scheme
 from sc3jax.evaluate import episode_metrics, summarize
 from sc3jax.scenario import Scenario, make_scenario, paper_scenario, stack
 
@@ -236,3 +239,51 @@ def write_csv(rows: list[dict], path: str | Path) -> None:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
+
+
+def _pool_seeds(metrics: dict[str, Array], points: int, seeds: int) -> dict[str, Array]:
+    """Per-episode metrics of (points·seeds, E) agents → (points, E) averaged over seeds on the
+    same draws; an episode is finite only if it is for every seed."""
+    shaped = jax.tree.map(lambda a: a.reshape(points, seeds, *a.shape[1:]), metrics)
+    pooled = {k: jnp.mean(v.astype(jnp.float32), axis=1) for k, v in shaped.items()}
+    pooled["finite"] = jnp.all(shaped["finite"], axis=1)
+    return pooled
+
+
+@functools.partial(jax.jit, static_argnames=("config", "episodes", "points", "seeds"))
+def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, seeds):
+    states, curves = ppo.train_many(keys, scenarios, config)
+
+    def metrics_of(state, scn):
+        return episode_metrics(
+            scn, policy_scheme(ppo.make_actor(state, config)), eval_key, episodes
+        )
+
+    metrics = jax.vmap(metrics_of)(states, scenarios)
+    per_seed = jax.vmap(summarize)(metrics)
+    pooled = jax.vmap(summarize)(_pool_seeds(metrics, points, seeds))
+    return states, curves, per_seed, pooled
+
+
+def drl_runner(config: ppo.PPOConfig, seeds: int = 3, episodes: int = 1000, train_seed: int = 0):
+    """The `drl` hook of `run_sweep`: trains `seeds` PPO agents per grid point (one
+    vmapped program over points × seeds), evaluates each with the deterministic actor on
+    the evaluation draws of the baselines, and returns rows `drl` (per-episode costs
+    averaged over seeds, CI over episodes) and `drl_seed<i>`."""
+
+    def run(points: list[dict], stacked: Scenario, key: Array) -> list[dict]:
+        P = stacked.Phi.shape[0]
+        reps = jax.tree.map(lambda a: jnp.repeat(a, seeds, axis=0), stacked)
+        seed_keys = jax.random.split(jax.random.key(train_seed), seeds)
+        keys = seed_keys[jnp.tile(jnp.arange(seeds), P)]
+        _, curves, per_seed, pooled = _train_and_evaluate(
+            keys, reps, key, config, episodes, P, seeds
+        )
+        per_seed, pooled = jax.device_get((per_seed, pooled))
+        rows = _rows(points, "drl", {k: v[: len(points)] for k, v in pooled.items()}, seeds)
+        for i in range(seeds):
+            sub = {k: v[i::seeds][: len(points)] for k, v in per_seed.items()}
+            rows += _rows(points, f"drl_seed{i}", sub, seeds=1)
+        return rows
+
+    return run

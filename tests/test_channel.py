@@ -313,3 +313,11 @@ def test_total_noise_precision_formula(x64):
         1 / (sw + 1 / lam),
         rtol=1e-12,
     )
+
+
+def test_fbl_rate_tiny_bandwidth_is_zero_not_inf():
+    """float32: γ = h² p / (B N0) overflows for B ~ 1e-33 Hz; the rate must still be 0."""
+    B = jnp.asarray([1e-38, 1e-33, 1e-20, 1e-6], jnp.float32)
+    consts = [jnp.asarray(c, jnp.float32) for c in (P_TX, N0, T, EPS)]
+    R = np.asarray(channel.fbl_rate(B, jnp.float32(1e-10), *consts))
+    assert np.all(R == 0.0)

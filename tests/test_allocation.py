@@ -1,0 +1,239 @@
+"""Allocation schemes (SPEC §3): feasibility of every scheme, global optimality of
+`communication` against brute-force grids, `greedy` against `equal` and a 1-D grid, and the
+fast expected-cost objective against `env.posterior_cov`."""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sc3jax import allocation, channel, env
+from sc3jax.scenario import paper_scenario
+
+N_STATES = 256
+N_DRAWS = 10  # channel draws against the brute force
+GRID_STATES = 32  # states against the greedy grid search
+N0 = 10 ** (-174 / 10) * 1e-3  # paper default, W/Hz
+P_TX = 0.1  # W
+
+
+@partial(jax.jit, static_argnums=(2,))
+def _states(key, s, n, steps=3):
+    """States after env.reset and a few equal-allocation cycles, one per random key."""
+
+    def one(k):
+        k_reset, *ks = jax.random.split(k, steps + 1)
+        state, _ = env.reset(k_reset, s)
+        for kk in ks:
+            state, *_ = env.step_bandwidth(kk, state, allocation.equal(kk, state, s), s)
+        return state
+
+    return jax.vmap(one)(jax.random.split(key, n))
+
+
+#: jit + vmap of every scheme over states (scenario traced: one compilation per shape/dtype)
+_BATCHED = {
+    name: jax.jit(jax.vmap(fn, in_axes=(None, 0, None))) for name, fn in allocation.SCHEMES.items()
+}
+
+
+def _run(name, states, s):
+    return _BATCHED[name](jax.random.PRNGKey(0), states, s)
+
+
+@jax.jit
+def _trace_cost(B, states, s):
+    return jax.vmap(lambda b, x: jnp.trace(s.M @ env.posterior_cov(b, x, s)))(B, states)
+
+
+def _sum_rate(B, h2, s):
+    return jnp.sum(channel.fbl_rate(B, h2, s.p, s.N0, s.T, s.eps), axis=-1)
+
+
+@pytest.fixture(scope="module", params=[20e3, 50e3], ids=["20kHz", "50kHz"])
+def batch(request):
+    s = paper_scenario(B_max=request.param)
+    return s, _states(jax.random.PRNGKey(int(request.param)), s, N_STATES)
+
+
+def _small_scenario(K, B_max, g=1e-12):
+    """K sensors (observing the first states of the paper system; K > 4: silent rows)."""
+    return paper_scenario(
+        C=np.eye(K, 4), sigma_w2=np.full(K, 0.1), g=np.broadcast_to(g, (K,)),
+        p=np.full(K, P_TX), B_max=B_max,
+    )  # fmt: skip
+
+
+def _states_with_channels(a):
+    """EnvStates (one per row of a) with channel energies a_k = |h_k|² p / N0."""
+    a = jnp.atleast_2d(jnp.asarray(a))
+    n, z = a.shape[0], jnp.zeros((a.shape[0], 4))
+    return env.EnvState(
+        x=z, xhat=z, P=jnp.broadcast_to(jnp.eye(4), (n, 4, 4)), h2=a * N0 / P_TX,
+        t=jnp.zeros(n, jnp.int32), unstable_count=jnp.zeros(n, jnp.int32),
+        diverged=jnp.zeros(n, bool),
+    )  # fmt: skip
+
+
+# ------------------------------------------------------------------------ every scheme
+
+
+def test_unknown_scheme_lists_names():
+    with pytest.raises(ValueError, match="communication.*equal.*greedy"):
+        allocation.get_scheme("nope")
+
+
+@pytest.mark.parametrize("name", [n for n in allocation.SCHEMES if n != "full"])
+def test_feasible_finite_and_batched(name, batch):
+    s, states = batch
+    B = np.asarray(_run(name, states, s), np.float64)
+    assert B.shape == (N_STATES, s.num_sensors)
+    assert np.all(np.isfinite(B))
+    assert np.all(B >= 0)
+    assert np.all(B.sum(axis=1) <= float(s.B_max) * (1 + 1e-4))
+
+
+# ------------------------------------------------------------------------ communication
+
+
+def test_rate_is_concave_on_the_rising_branch(x64):
+    """The method's premise (SPEC §3): R is 0 up to the onset b0, then concave up to the peak
+    pk (argmax on [0, B_max]), for channel energies from barely alive to very strong."""
+    a = np.geomspace(2.2e4, 1e10, 40)
+    state = _states_with_channels(a)
+    branch = jax.jit(allocation._rising_branch, static_argnums=(0, 1, 3, 4))
+    rate, slope = allocation._rate_fns(jax.tree.map(lambda v: v[0], state), _small_scenario(40, 1))
+    for B_max in (20e3, 50e3, 200e3):
+        b0, pk = (np.asarray(v) for v in branch(rate, slope, jnp.asarray(B_max), 40, jnp.float64))
+        alive = b0 <= B_max
+        assert alive[-30:].all()  # a ≥ 1e5: positive rates
+        assert np.all(np.asarray(rate(jnp.asarray(b0 * (1 - 1e-6))))[alive] == 0)
+        B = b0 + (pk - b0) * np.linspace(0, 1, 2001)[:, None]
+        R = np.asarray(rate(jnp.asarray(B)))[:, alive]
+        assert np.all(R.max(axis=0) <= R[-1] * (1 + 1e-12))
+        grid = np.linspace(0, B_max, 20001)[:, None]
+        assert np.all(np.asarray(rate(jnp.asarray(grid)))[:, alive].max(0) <= R[-1] * (1 + 1e-9))
+        chord = np.diff(R, axis=0) / np.diff(B[:, alive], axis=0)
+        assert np.all(np.diff(chord, axis=0) <= 1e-7 * np.abs(chord).max(axis=0)), B_max
+
+
+def _brute_force(a, B_max, n):
+    """max Σ R_k over a grid of the simplex Σ B ≤ B_max (last sensor: best B ≤ what is left),
+    and the grid's resolution error bound Σ_k h · max |R_k'| ≈ Σ_k max |ΔR_k|."""
+    s = _small_scenario(len(a), B_max)
+    grid = np.linspace(0.0, B_max, n)
+    R = np.stack([np.asarray(channel.fbl_rate(grid, ak * N0 / P_TX, P_TX, s.N0, s.T, s.eps))
+                  for ak in a])  # fmt: skip
+    best_last = np.maximum.accumulate(R[-1])
+    if len(a) == 2:
+        total = R[0] + best_last[::-1]
+    else:
+        i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+        left = n - 1 - i - j
+        total = np.where(left >= 0, R[0][i] + R[1][j] + best_last[np.maximum(left, 0)], -np.inf)
+    return total.max(), np.abs(np.diff(R, axis=1)).max(axis=1).sum()
+
+
+@pytest.mark.parametrize("K,n", [(2, 20001), (3, 801)])
+def test_communication_matches_brute_force(K, n, x64):
+    rng = np.random.default_rng(K)
+    draws = [10 ** rng.uniform(4.5, 8.5, K) for _ in range(5)]
+    draws += [np.r_[3e4, 10 ** rng.uniform(5, 8, K - 1)] for _ in range(2)]  # peak < B_max
+    draws += [np.r_[1e4, 10 ** rng.uniform(5, 8, K - 1)]]  # a sensor with R ≡ 0
+    draws += [np.r_[4e4, 2.5e4, 1e7][:K], np.r_[2e6, 1.5e6, 1e6][:K]]  # all weak; all similar
+    assert len(draws) == N_DRAWS
+    states = _states_with_channels(np.array(draws))
+    for B_max in (20e3, 50e3, 100e3):
+        s = _small_scenario(K, B_max)
+        B = _run("communication", states, s)
+        value = np.asarray(_sum_rate(B, states.h2, s))
+        assert np.all(np.asarray(B) >= 0)
+        assert np.all(np.asarray(B.sum(axis=1)) <= B_max * (1 + 1e-12))
+        for a, v, b in zip(draws, value, np.asarray(B), strict=True):
+            grid_best, resolution = _brute_force(a, B_max, n)
+            assert grid_best * (1 - 1e-9) <= v <= grid_best + resolution, (B_max, a, b)
+
+
+def test_communication_beats_every_scheme_on_sum_rate(batch):
+    """On the paper scenario no scheme's allocation has a larger sum rate, and the optimum
+    usually switches weak sensors off (SPEC §3)."""
+    s, states = batch
+    B_comm = _run("communication", states, s)
+    best = np.asarray(_sum_rate(B_comm, states.h2, s))
+    for name in ("equal", "sensing", "greedy"):
+        other = np.asarray(_sum_rate(_run(name, states, s), states.h2, s))
+        assert np.all(best >= other * (1 - 1e-5)), name
+    assert np.mean(np.sum(np.asarray(B_comm) == 0, axis=1) >= 1) > 0.5
+
+
+def test_weak_channels_leave_budget_unspent(x64):
+    """Sensors that all peak below B_max: both communication and greedy stop at the peaks
+    rather than push the rates down past them."""
+    s = _small_scenario(2, 100e3)
+    # batch sizes as in the tests below and above, so the compiled schemes are reused
+    states = _states_with_channels(np.tile([3.0e4, 3.5e4], (GRID_STATES, 1)))
+    B = _run("communication", jax.tree.map(lambda v: v[:N_DRAWS], states), s)[0]
+    assert float(B.sum()) < 0.9 * 100e3
+    rate, slope = allocation._rate_fns(jax.tree.map(lambda v: v[0], states), s)
+    R, dR = slope(B)
+    np.testing.assert_allclose(np.asarray(dR * B / R), 0.0, atol=1e-5)  # R' = 0: the peaks
+    B_g = _run("greedy", states, s)
+    assert np.all(np.asarray(B_g.sum(axis=1)) < 0.9 * 100e3)
+    equal = _run("equal", states, s)
+    assert np.all(np.asarray(_trace_cost(B_g, states, s) < _trace_cost(equal, states, s)))
+
+
+# ------------------------------------------------------------------------ greedy
+
+
+def test_expected_cost_fn_matches_posterior_cov(x64):
+    s = paper_scenario()
+    states = _states(jax.random.PRNGKey(5), s, 32)
+    B = jax.random.dirichlet(jax.random.PRNGKey(6), jnp.ones(4), (32, 8)) * s.B_max
+    B = B.at[:, :3, 0].set(0.0)  # silent sensors: π_k = 0
+
+    @jax.jit
+    def compare(B, states):
+        def one(b, x):
+            value, value_and_grad = allocation.expected_cost_fn(x, s)
+            ref = lambda bb: jnp.trace(s.M @ env.posterior_cov(bb, x, s))  # noqa: E731
+            return value(b), *value_and_grad(b), jax.vmap(jax.value_and_grad(ref))(b)
+
+        return jax.vmap(one)(B, states)
+
+    f_value, f, g, (f_ref, g_ref) = compare(B, states)
+    np.testing.assert_allclose(f, f_ref, rtol=1e-10)
+    np.testing.assert_allclose(f_value, f_ref, rtol=1e-10)
+    assert np.all(np.isfinite(g))
+    ok = np.all(np.isfinite(np.asarray(g_ref)), axis=-1)  # autodiff through √π is NaN at π = 0
+    assert ok.mean() > 0.5
+    np.testing.assert_allclose(np.asarray(g)[ok], np.asarray(g_ref)[ok], rtol=1e-7, atol=1e-14)
+
+
+def test_greedy_never_worse_than_equal(batch):
+    s, states = batch
+    f_greedy = np.asarray(_trace_cost(_run("greedy", states, s), states, s))
+    f_equal = np.asarray(_trace_cost(_run("equal", states, s), states, s))
+    assert np.all(f_greedy <= f_equal * (1 + 1e-5))
+    assert np.mean(f_greedy < f_equal * (1 - 1e-3)) > 0.5
+
+
+def test_greedy_matches_grid_search_k2(x64):
+    line = jnp.linspace(0.0, 1.0, 4001)[:, None] * jnp.asarray([1.0, -1.0]) + jnp.asarray([0, 1])
+
+    @jax.jit
+    def grid_min(states, s):  # the full-budget line B = (B_1, B_max − B_1)
+        cost = lambda x: jax.vmap(lambda b: jnp.trace(s.M @ env.posterior_cov(b, x, s)))  # noqa: E731
+        return jax.vmap(lambda x: jnp.min(cost(x)(s.B_max * line)))(states)
+
+    for B_max in (20e3, 50e3):
+        s = _small_scenario(2, B_max, g=np.array([3e-13, 1e-12]))
+        states = _states(jax.random.PRNGKey(int(B_max)), s, GRID_STATES)
+        B = _run("greedy", states, s)
+        f = np.asarray(_trace_cost(B, states, s))
+        grid = np.asarray(grid_min(states, s))
+        assert np.all(f <= grid * (1 + 1e-6))
+        np.testing.assert_allclose(f, grid, rtol=1e-4)
+        assert np.all(np.asarray(B.sum(axis=1)) <= B_max * (1 + 1e-12))
