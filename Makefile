@@ -1,7 +1,7 @@
 PY := .venv/bin/python
 PIP := .venv/bin/pip
 
-.PHONY: install test test-all lint run clean
+.PHONY: install test test-all lint run evaluate clean
 
 .venv/.installed: pyproject.toml
 	python3 -m venv .venv
@@ -20,7 +20,12 @@ test-all: install
 lint: install
 	.venv/bin/ruff check sc3jax tests experiments
 
+# The main job: train the PPO allocator on the paper default (B_max = 50 kHz, 4e5 steps),
+# then evaluate it next to every baseline on 1000 common-random-number episodes.
 run: install
+	.venv/bin/sc3jax train --preset tuned --seeds 1 --out runs/main
+
+evaluate: install
 	.venv/bin/sc3jax evaluate --b-max 50000 --episodes 1000 --seed 0
 
 clean:
