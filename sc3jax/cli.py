@@ -174,6 +174,74 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_axis(text: str) -> tuple[str, tuple]:
+    """'B_max=20e3,50e3' -> ('B_max', (20000.0, 50000.0)); non-numbers stay strings."""
+    name, sep, values = text.partition("=")
+    if not sep or not values:
+        raise ValueError(f"grid: expected NAME=V1,V2,..., got {text!r}")
+
+    def value(v: str) -> Any:
+        try:
+            return float(v)
+        except ValueError:
+            return v.strip()
+
+    return name.strip(), tuple(value(v) for v in values.split(","))
+
+
+def _load_grid_file(path: str) -> dict[str, Any]:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise ValueError(f"grid file {path}: {err}") from err
+    if not isinstance(data.get("axes"), dict):
+        raise ValueError(f"grid file {path}: needs an [axes] table, e.g. B_max = [20e3, 50e3]")
+    return data
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from sc3jax import ppo, sweep
+
+    spec: dict[str, Any] = _load_grid_file(args.grid_file) if args.grid_file else {"axes": {}}
+    axes = {k: tuple(v if isinstance(v, list) else [v]) for k, v in spec["axes"].items()}
+    axes.update(dict(_parse_axis(a) for a in args.grid))
+    if not axes:
+        raise ValueError("grid: give at least one axis (--grid NAME=V1,V2 or --grid-file)")
+    for name in ("scenario_seed",):
+        if name in axes:
+            axes[name] = tuple(int(v) for v in axes[name])
+    overrides = {"B_max": args.b_max} if args.b_max is not None else {}
+    grid = sweep.Grid(axes=axes, system=spec.get("system", args.system),
+                      scenario_seed=int(spec.get("scenario_seed", args.scenario_seed)),
+                      overrides={**spec.get("overrides", {}), **overrides},
+                      base_file=args.scenario)  # fmt: skip
+    schemes = list(spec.get("schemes", args.schemes))
+    config = ppo.PPOConfig(**ppo.PRESETS[args.preset], total_steps=args.total_steps)
+    drl = sweep.drl_runner(config, seeds=args.seeds, episodes=args.episodes,
+                           train_seed=args.seed) if "drl" in schemes else None  # fmt: skip
+    start = time.perf_counter()
+    rows = sweep.run_sweep(grid, schemes, args.out, seed=args.seed, episodes=args.episodes,
+                           chunk_size=args.chunk_size, drl=drl)  # fmt: skip
+    elapsed = time.perf_counter() - start
+    out = Path(args.out)
+    sweep.write_csv(rows, out / "results.csv")
+    payload = {"config": {"command": "sweep", "grid": grid.to_dict(), "schemes": schemes,
+                          "episodes": args.episodes, "seed": args.seed, "seconds": elapsed,
+                          "chunk_size": args.chunk_size,
+                          "ppo": dataclasses.asdict(config) if drl else None,
+                          "seeds": args.seeds if drl else None},
+               "scenario": grid.scenario(grid.points()[0]).to_dict()}  # fmt: skip
+    (out / "sweep.json").write_text(json.dumps(payload, indent=1))
+    print(f"{len(rows)} rows in {elapsed:.1f} s -> {out / 'results.csv'}")
+    return 0
+
+
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     from sc3jax.scenario import SYSTEMS
 
@@ -225,6 +293,28 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--quiet", action="store_true", help="no progress lines")
     tr.add_argument("--out", default="runs/train", metavar="DIR")
     tr.set_defaults(func=cmd_train)
+
+    sw = sub.add_parser("sweep", help="evaluate (and train) schemes over a scenario grid")
+    _add_scenario_args(sw)
+    sw.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2",
+                    help="a grid axis (repeatable); names: " + ", ".join(
+                        ["B_max", "T", "p", "p_dbw", "sigma_w2", "rho", "g0", "Phi00",
+                         "system", "scenario_seed"]))  # fmt: skip
+    sw.add_argument(
+        "--grid-file",
+        metavar="FILE.toml",
+        help="TOML with an [axes] table (and optional schemes, system, overrides)",
+    )
+    sw.add_argument("--schemes", nargs="+", default=list(BASELINES), metavar="NAME",
+                    help="registered schemes and/or drl")  # fmt: skip
+    sw.add_argument("--episodes", type=int, default=1000)
+    sw.add_argument("--seed", type=int, default=0)
+    sw.add_argument("--chunk-size", type=int, default=8, help="grid points per compiled chunk")
+    sw.add_argument("--seeds", type=int, default=3, help="drl: agents per grid point")
+    sw.add_argument("--total-steps", type=int, default=400_000, help="drl: steps per agent")
+    sw.add_argument("--preset", default="tuned", choices=("paper", "tuned"))
+    sw.add_argument("--out", default="runs/sweep", metavar="DIR")
+    sw.set_defaults(func=cmd_sweep)
     return parser
 
 

@@ -92,3 +92,19 @@ def test_four_fake_devices_equal_one(tmp_path):
                 np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=k)
             else:
                 assert a[k] == b[k]
+
+
+def test_sweep_cli_with_toml_grid(tmp_path):
+    from sc3jax.cli import main
+
+    grid_file = tmp_path / "grid.toml"
+    grid_file.write_text("[axes]\nB_max = [40e3, 60e3]\n")
+    out = tmp_path / "out"
+    assert main(["sweep", "--grid-file", str(grid_file), "--grid", "sigma_w2=0.1,0.5",
+                 "--schemes", "equal", "--episodes", str(EPISODES), "--chunk-size", "4",
+                 "--out", str(out)]) == 0  # fmt: skip
+    text = (out / "results.csv").read_text().splitlines()
+    assert text[0].startswith("B_max,sigma_w2,scheme") and len(text) == 5
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["config"]["grid"]["axes"] == {"B_max": [40e3, 60e3], "sigma_w2": [0.1, 0.5]}
+    assert main(["sweep", "--grid", "bogus=1", "--out", str(out)]) == 2
