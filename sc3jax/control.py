@@ -87,7 +87,10 @@ def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
     """
     Cw = jnp.sqrt(pi)[:, None] * C
     S = Cw @ P @ Cw.T + jnp.eye(C.shape[0], dtype=P.dtype)
-    Kw = jnp.linalg.solve(S, Cw @ P).T  # S symmetric: (S^{-1} Cw P)^T = P Cw^T S^{-1}
+    # S ⪰ I is SPD and well conditioned: Cholesky is exact enough and, for these tiny
+    # batched systems on CPU, ~1.5-2x faster than an LU solve.
+    # (S^{-1} Cw P)^T = P Cw^T S^{-1} since S is symmetric.
+    Kw = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(S), True), Cw @ P).T
     return Kw, Cw
 
 

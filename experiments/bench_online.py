@@ -1,0 +1,96 @@
+"""Latency of the hub's online cycle (paper §III-E) on CPU: allocate + update per cycle.
+
+    .venv/bin/python -m experiments.bench_online [--cycles 10000] [--network three_path]
+
+Measures, after warm-up, the wall time per cycle of
+  - two calls: ``B = alloc.allocate(h2); u = alloc.update(y, B, h2)``;
+  - fused: ``u, B_next = alloc.cycle(y, B, h2, h2_next)`` (one compiled call);
+  - the NumPy-only actor (`sc3jax.export.numpy_actor`) forward pass alone.
+Inputs are NumPy arrays (as a deployment would pass them), outputs are
+converted back to NumPy, so the numbers include dispatch and transfers.
+Randomly initialised actor parameters (latency does not depend on training).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from sc3jax import env, networks, paper_scenario, ppo  # noqa: E402
+from sc3jax.export import export_actor_npz, numpy_actor, numpy_observation  # noqa: E402
+from sc3jax.online import OnlineAllocator  # noqa: E402
+
+
+def _time(fn, cycles: int, repeats: int) -> tuple[float, float]:
+    """Best of `repeats` mean (wall, process CPU) µs per call over `cycles` calls. CPU time
+    is the better figure on a shared machine, where other processes inflate wall time."""
+    wall = cpu = float("inf")
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        for i in range(cycles):
+            fn(i)
+        wall = min(wall, (time.perf_counter() - t0) / cycles * 1e6)
+        cpu = min(cpu, (time.process_time() - c0) / cycles * 1e6)
+    return wall, cpu
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=10_000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--network", default="three_path", choices=networks.NETWORKS)
+    args = ap.parse_args()
+
+    s = paper_scenario()
+    config = ppo.PPOConfig(network=args.network)
+    K = s.num_sensors
+    params = networks.init_params(jax.random.key(0), config.network, env.observation_sizes(s), K)
+    alloc = OnlineAllocator(params, config, s)
+    rng = np.random.default_rng(0)
+    h2s = (np.asarray(s.g) * rng.exponential(size=(args.cycles + 1, K))).astype(np.float32)
+    ys = rng.standard_normal((args.cycles, K)).astype(np.float32)
+
+    def two_calls(i):
+        B = alloc.allocate(h2s[i])
+        alloc.update(ys[i], B, h2s[i])
+
+    state = {"B": alloc.allocate(h2s[0])}
+
+    def fused(i):
+        _, state["B"] = alloc.cycle(ys[i], state["B"], h2s[i], h2s[i + 1])
+
+    with tempfile.TemporaryDirectory() as tmp:
+        act = numpy_actor(export_actor_npz(params, config, f"{tmp}/actor.npz"))
+    xhat, P = alloc.twin
+    p, B_max, N0 = np.asarray(s.p), float(s.B_max), float(s.N0)
+
+    def numpy_forward(i):
+        act(numpy_observation(h2s[i], xhat, P, p, B_max, N0))
+
+    for fn in (two_calls, fused, numpy_forward):  # warm-up: compile and caches
+        for i in range(200):
+            fn(i)
+    alloc.reset()
+    print(f"device {jax.devices()[0].device_kind}, network {args.network}, "
+          f"{args.cycles} cycles, best of {args.repeats}")  # fmt: skip
+    rows = [
+        ("allocate + update (two jitted calls)", two_calls, "cycle"),
+        ("cycle (one fused jitted call)", fused, "cycle"),
+        ("NumPy actor forward (observe + act)", numpy_forward, "call"),
+    ]
+    for label, fn, unit in rows:
+        wall, cpu = _time(fn, args.cycles, args.repeats)
+        print(f"{label:<38} {wall:7.1f} µs/{unit} wall  {cpu:7.1f} µs/{unit} CPU")
+    print(f"load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,231 @@
+"""Online deployment at the hub: the trained actor plus the digital twin (paper §III-E).
+
+Per control cycle t the hub (EIH)
+
+1. estimates the channel |h_{k,t}|² (pilots) and calls ``B = alloc.allocate(h2)``:
+   the actor's deterministic action on o_t = {h, x̂_{t|t-1}, P_{t|t-1}}
+   (`env.observe` scaling, observation normalisation included) mapped to
+   bandwidths by the paper's eq. B_k (`env.action_to_bandwidth`);
+2. sends B to the sensors, receives their readings ỹ (K,) and calls
+   ``u = alloc.update(y, B, h2)``: the Kalman update with the total-noise
+   precisions π_k that B and h2 imply (`env.link_precision`), the LQR input
+   u = −G x̂_t, and the prediction of the next prior x̂_{t+1|t}, P_{t+1|t}.
+
+Reading format. `update` takes the real readings ỹ_k = c_k^T x + w_k + n_k
+as the hub decodes them. It forms the whitened innovation √π_k (ỹ_k − c_k^T x̂)
+itself; a sensor whose reading carries no information (π_k = 0, e.g. B_k = 0
+or a zero rate) or whose reading is missing (NaN / ±inf: a lost packet or a
+silent sensor) gets exactly zero gain, and the covariance update treats it as
+not measured (π_k = 0), so P stays consistent. `update_whitened` takes the
+whitened innovation instead (the form `env.step_bandwidth` simulates).
+
+`cycle(y, B, h2, h2_next) -> (u, B_next)` fuses `update` of this cycle with
+`allocate` of the next one in a single compiled call (one dispatch instead of
+two). It is valid when the next channel estimate is known when the readings
+arrive (e.g. pilots carried with the data packets); otherwise call `update`
+and `allocate` separately. u is the same either way.
+
+Underneath are pure module-level jitted functions (`allocate_fn`,
+`update_fn`, `update_whitened_fn`, `cycle_fn`) with the actor parameters,
+the scenario and the twin (x̂, P) passed explicitly (compiled once per
+config and shapes, shared by all allocators); the class only holds the twin
+and the last update's info (`info`: throughput, precision π, posterior x̂_t,
+P_t, expected_cost).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sc3jax import checkpoint, control, env, ppo
+from sc3jax.scenario import Scenario
+
+Array = jax.Array
+
+
+def _twin_state(xhat: Array, P: Array, h2: Array) -> env.EnvState:
+    """An EnvState carrying only what the hub knows (x is unknown: x̂ stands in, unused)."""
+    zero = jnp.zeros((), jnp.int32)
+    return env.EnvState(xhat, xhat, P, h2, zero, zero, jnp.zeros((), bool))
+
+
+def make_allocate(
+    actor: Callable[[env.Observation], Array], scenario: Scenario
+) -> Callable[[Array, Array, Array], Array]:
+    """Pure ``allocate(xhat, P, h2) -> B`` (K,), the `drl` scheme on the twin's prior."""
+
+    def allocate(xhat: Array, P: Array, h2: Array) -> Array:
+        obs = env.observe(_twin_state(xhat, P, h2), scenario)
+        return env.action_to_bandwidth(actor(obs), scenario.B_max)
+
+    return allocate
+
+
+def make_update(scenario: Scenario, whitened: bool = False) -> Callable:
+    """Pure ``update(xhat, P, y, B, h2) -> (u, xhat_next, P_next, info)``.
+
+    `y`: readings ỹ (K,) (NaN/inf = no reading), or with `whitened` the
+    whitened innovation √π (ỹ − C x̂). info: throughput D (bits), precision π
+    (as used: 0 where the reading was missing), posterior x̂_t, P_t and
+    expected_cost tr(M P_t).
+    """
+    s = scenario
+
+    def update(xhat: Array, P: Array, y: Array, B: Array, h2: Array):
+        state = _twin_state(xhat, P, h2)
+        D, pi = env.link_precision(B, state, s)
+        y = jnp.asarray(y, xhat.dtype)
+        valid = jnp.isfinite(y) & (pi > 0)
+        pi = jnp.where(valid, pi, 0.0)
+        if whitened:
+            innovation_w = jnp.where(valid, y, 0.0)
+        else:
+            innovation_w = jnp.where(
+                valid, jnp.sqrt(pi) * (jnp.where(valid, y, 0.0) - s.C @ xhat), 0.0
+            )
+        x_post, P_post = control.kalman_update(xhat, P, s.C, pi, innovation_w)
+        u = -s.G @ x_post
+        xhat_next, P_next = control.kalman_predict(x_post, P_post, u, s.Phi, s.Gamma, s.V)
+        info = {
+            "throughput": D,
+            "precision": pi,
+            "x_post": x_post,
+            "P_post": P_post,
+            "expected_cost": jnp.trace(s.M @ P_post),
+        }
+        return u, xhat_next, P_next, info
+
+    return update
+
+
+def _actor(params: Any, obs_stats: Any, config: ppo.PPOConfig) -> Callable:
+    return lambda obs: ppo.policy_action(params, obs, config, obs_stats)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def allocate_fn(params, obs_stats, scenario, xhat, P, h2, *, config):
+    """Jitted ``B = allocate(xhat, P, h2)`` of the actor (params, obs_stats, config)."""
+    return make_allocate(_actor(params, obs_stats, config), scenario)(xhat, P, h2)
+
+
+@jax.jit
+def update_fn(scenario, xhat, P, y, B, h2):
+    """Jitted `make_update` on readings ỹ: (u, xhat_next, P_next, info)."""
+    return make_update(scenario)(xhat, P, y, B, h2)
+
+
+@jax.jit
+def update_whitened_fn(scenario, xhat, P, innovation_w, B, h2):
+    """Jitted `make_update` on whitened innovations: (u, xhat_next, P_next, info)."""
+    return make_update(scenario, whitened=True)(xhat, P, innovation_w, B, h2)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def cycle_fn(params, obs_stats, scenario, xhat, P, y, B, h2, h2_next, *, config):
+    """Jitted update of this cycle then allocate of the next: (u, xhat_next, P_next, B_next)."""
+    u, xhat_next, P_next, _ = make_update(scenario)(xhat, P, y, B, h2)
+    actor = _actor(params, obs_stats, config)
+    return u, xhat_next, P_next, make_allocate(actor, scenario)(xhat_next, P_next, h2_next)
+
+
+class OnlineAllocator:
+    """The hub's online loop: actor + digital twin (paper §III-E); see the module docstring.
+
+    ``OnlineAllocator(state_or_params, config, scenario, obs_stats=None)`` with a
+    single-agent `ppo.TrainState` (its obs statistics are used) or bare actor
+    params (then pass `obs_stats` if ``config.normalize_obs``); or
+    ``OnlineAllocator.from_checkpoint(path, seed_index=0)``.
+
+    The twin starts at the reset prior x̂ = 0, P = P1 (`reset`, or
+    `reset(xhat, P)` for another prior). Inputs are array-likes; outputs are
+    NumPy arrays in the scenario's dtype.
+    """
+
+    def __init__(
+        self, state_or_params: Any, config: ppo.PPOConfig, scenario: Scenario, obs_stats: Any = None
+    ) -> None:
+        if isinstance(state_or_params, ppo.TrainState):
+            params = state_or_params.params
+            obs_stats = state_or_params.obs_stats if obs_stats is None else obs_stats
+        else:
+            params = state_or_params
+        if jnp.ndim(params["params"]["log_std"]) != 1:
+            raise ValueError("OnlineAllocator: batched params; pick one agent (seed_index)")
+        if config.normalize_obs and obs_stats is None:
+            raise ValueError("OnlineAllocator: config.normalize_obs is set, pass the obs_stats")
+        self.config, self.scenario = config, scenario
+        self.params, self.obs_stats = params, obs_stats
+        self._actor_args = (params, obs_stats if config.normalize_obs else None, scenario)
+        self.info: dict[str, Any] = {}
+
+        self._dtype = scenario.P1.dtype
+        self._np_dtype = np.dtype(self._dtype)
+        self.reset()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, seed_index: int = 0) -> OnlineAllocator:
+        """From a `checkpoint.save` directory; `seed_index` picks one agent of a seed batch."""
+        state, config, scenario = checkpoint.load(path)
+        if state.update.ndim == 1:
+            state = checkpoint.seed_state(state, seed_index)
+        elif seed_index != 0:
+            raise ValueError(f"from_checkpoint: {path} holds one agent, seed_index={seed_index}")
+        return cls(state, config, scenario)
+
+    # ------------------------------------------------------------------ twin
+    def reset(self, xhat: Any = None, P: Any = None) -> None:
+        """Set the twin's prior (default x̂_{1|0} = 0, P_{1|0} = P1, as `env.reset`)."""
+        s = self.scenario
+        self.xhat = (
+            jnp.zeros((s.num_states,), self._dtype)
+            if xhat is None
+            else jnp.asarray(xhat, self._dtype)
+        )
+        self.P = s.P1 if P is None else jnp.asarray(P, self._dtype)
+
+    @property
+    def twin(self) -> tuple[np.ndarray, np.ndarray]:
+        """The current prior (x̂_{t|t-1}, P_{t|t-1}) as NumPy arrays."""
+        return np.asarray(self.xhat), np.asarray(self.P)
+
+    # ------------------------------------------------------------------ cycle
+    def _h(self, x: Any) -> np.ndarray:
+        # np.asarray, not jnp.asarray: a NumPy argument goes to the compiled call directly,
+        # while jnp.asarray costs ~90 µs of Python per array on CPU.
+        return np.asarray(x, self._np_dtype)
+
+    def allocate(self, h2: Any) -> np.ndarray:
+        """Bandwidths B (K,) in Hz for this cycle's channel |h|² (K,)."""
+        B = allocate_fn(*self._actor_args, self.xhat, self.P, self._h(h2), config=self.config)
+        return np.asarray(B)
+
+    def update(self, y: Any, B: Any, h2: Any) -> np.ndarray:
+        """Readings ỹ (K,) (NaN = none) received with bandwidths B on channel h2 -> u (m,).
+
+        Advances the twin to the next prior."""
+        args = (self._h(y), self._h(B), self._h(h2))
+        u, self.xhat, self.P, self.info = update_fn(self.scenario, self.xhat, self.P, *args)
+        return np.asarray(u)
+
+    def update_whitened(self, innovation_w: Any, B: Any, h2: Any) -> np.ndarray:
+        """`update` from the whitened innovation √π (ỹ − C x̂) (K,) instead of ỹ."""
+        args = (self._h(innovation_w), self._h(B), self._h(h2))
+        u, self.xhat, self.P, self.info = update_whitened_fn(
+            self.scenario, self.xhat, self.P, *args
+        )
+        return np.asarray(u)
+
+    def cycle(self, y: Any, B: Any, h2: Any, h2_next: Any) -> tuple[np.ndarray, np.ndarray]:
+        """`update(y, B, h2)` then `allocate(h2_next)` in one compiled call -> (u, B_next)."""
+        args = (self._h(y), self._h(B), self._h(h2), self._h(h2_next))
+        u, self.xhat, self.P, B_next = cycle_fn(
+            *self._actor_args, self.xhat, self.P, *args, config=self.config
+        )
+        return np.asarray(u), np.asarray(B_next)

@@ -1,0 +1,149 @@
+"""The online allocator (paper §III-E) against the simulated loop of `env.step_bandwidth`."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sc3jax import checkpoint, control, env, networks, paper_scenario, ppo
+from sc3jax.allocation import policy_scheme
+from sc3jax.online import OnlineAllocator, update_fn
+
+
+@pytest.fixture(scope="module")
+def setup():
+    s = paper_scenario()
+    config = ppo.PPOConfig()
+    sizes, K = env.observation_sizes(s), s.num_sensors
+    params = networks.init_params(jax.random.key(7), "three_path", sizes, K)
+    out = params["params"]["actor"]["out"]
+    big = {**out, "kernel": 100.0 * out["kernel"]}  # actions spread over [−1, 1]
+    params = {"params": {**params["params"], "actor": {**params["params"]["actor"], "out": big}}}
+    return s, config, params, OnlineAllocator(params, config, s)
+
+
+def _reference(s, config, params):
+    """One simulated cycle: the drl scheme's B, env.step_bandwidth, and the readings ỹ the
+    hub would decode for that cycle's noise (NaN where the link carries nothing)."""
+    scheme = policy_scheme(lambda obs: ppo.policy_action(params, obs, config))
+
+    @jax.jit
+    def cycle(key, state):
+        B = scheme(None, state, s)
+        k_meas, _, _ = jax.random.split(key, 3)
+        z = jax.random.normal(k_meas, (s.num_sensors,), state.x.dtype)
+        _, pi = env.link_precision(B, state, s)
+        y = jnp.where(pi > 0, s.C @ state.x + z / jnp.sqrt(jnp.where(pi > 0, pi, 1.0)), jnp.nan)
+        new, _, _, _, info = env.step_bandwidth(key, state, B, s)
+        return B, y, new, info
+
+    return cycle
+
+
+def test_allocator_reproduces_the_simulated_loop(setup):
+    s, config, params, alloc = setup
+    cycle = _reference(s, config, params)
+    state, _ = env.reset(jax.random.key(0), s)
+    alloc.reset()
+    keys = jax.random.split(jax.random.key(1), s.horizon)
+    for t, k in enumerate(keys):
+        B_ref, y, new, info = cycle(k, state)
+        xhat, P = alloc.twin
+        np.testing.assert_allclose(xhat, state.xhat, rtol=1e-4, atol=1e-4, err_msg=f"t={t}")
+        np.testing.assert_allclose(P, state.P, rtol=1e-4, atol=1e-4, err_msg=f"t={t}")
+        B = alloc.allocate(np.asarray(state.h2))
+        np.testing.assert_allclose(B, B_ref, rtol=1e-4, err_msg=f"t={t}")
+        u = alloc.update(np.asarray(y), B, np.asarray(state.h2))
+        assert u.shape == (s.num_inputs,)
+        np.testing.assert_allclose(
+            u @ np.asarray(s.R) @ u, info["input_cost"], rtol=1e-3, atol=1e-7
+        )
+        state = new
+    assert np.ptp(np.asarray(B_ref)) > 1e3  # the actor does not split equally
+    np.testing.assert_allclose(alloc.twin[0], state.xhat, rtol=1e-4, atol=1e-4)
+
+
+def test_whitened_update_matches_env_step_exactly(setup):
+    s, config, params, alloc = setup
+    state, _ = env.reset(jax.random.key(3), s)
+    alloc.reset()
+    key = jax.random.key(4)
+    B = alloc.allocate(np.asarray(state.h2))
+    D, pi = env.link_precision(jnp.asarray(B), state, s)
+    z = jax.random.normal(jax.random.split(key, 3)[0], (s.num_sensors,))
+    innovation_w = jnp.sqrt(pi) * (s.C @ (state.x - state.xhat)) + z
+    alloc.update_whitened(np.asarray(innovation_w), B, np.asarray(state.h2))
+    new, _, _, _, _ = env.step_bandwidth(key, state, jnp.asarray(B), s)
+    np.testing.assert_allclose(alloc.twin[0], new.xhat, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(alloc.twin[1], new.P, rtol=1e-5, atol=1e-6)
+
+
+def test_missing_and_silent_readings_are_ignored(setup):
+    s, _, _, alloc = setup
+    xhat, P = np.asarray([0.3, -0.2, 0.1, 0.5], np.float32), np.asarray(s.P1)
+    h2 = np.asarray(s.g)
+    B = np.full(4, float(s.B_max) / 4, np.float32)
+    y = np.asarray([1.0, -0.5, 0.2, 0.7], np.float32)
+    u, xn, Pn, info = update_fn(s, xhat, P, y, B, h2)
+    assert np.all(np.asarray(info["precision"]) > 0)
+    # a NaN reading = that sensor not measured: exactly the Kalman update with π_0 = 0
+    y_nan = y.copy()
+    y_nan[0] = np.nan
+    u1, xn1, Pn1, info1 = update_fn(s, xhat, P, y_nan, B, h2)
+    pi = np.asarray(info["precision"]).copy()
+    pi[0] = 0.0
+    innov = np.sqrt(pi) * (y - np.asarray(s.C) @ xhat)
+    innov[0] = 0.0
+    x_post, P_post = control.kalman_update(xhat, P, s.C, pi, innov)
+    np.testing.assert_allclose(info1["x_post"], x_post, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(info1["P_post"], P_post, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(u1, -np.asarray(s.G) @ np.asarray(x_post), rtol=1e-5, atol=1e-7)
+    assert np.all(np.isfinite(np.asarray(xn1))) and not np.allclose(xn1, xn)
+    # B_0 = 0: the reading of sensor 0 is ignored whatever it holds (NaN included)
+    B0 = B.copy()
+    B0[0] = 0.0
+    y_big = y.copy()
+    y_big[0] = 1e6
+    outs = [update_fn(s, xhat, P, yy, B0, h2) for yy in (y, y_nan, y_big)]
+    assert float(outs[0][3]["precision"][0]) == 0.0
+    for o in outs[1:]:
+        np.testing.assert_array_equal(o[0], outs[0][0])
+        np.testing.assert_array_equal(o[2], outs[0][2])
+    np.testing.assert_array_equal(outs[0][2], Pn1)  # same as the NaN reading at B_0 > 0
+
+
+def test_cycle_fuses_update_and_allocate(setup):
+    s, _, _, alloc = setup
+    h2, h2_next = np.asarray(s.g), 2.0 * np.asarray(s.g)
+    y = np.asarray([1.0, np.nan, 0.2, 0.7], np.float32)
+    alloc.reset()
+    B = alloc.allocate(h2)
+    u, B_next = alloc.cycle(y, B, h2, h2_next)
+    twin = alloc.twin
+    alloc.reset()
+    u2 = alloc.update(y, alloc.allocate(h2), h2)
+    np.testing.assert_allclose(u, u2, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(B_next, alloc.allocate(h2_next), rtol=1e-6)
+    np.testing.assert_allclose(twin[1], alloc.twin[1], rtol=1e-6)
+
+
+def test_from_checkpoint(tmp_path, setup, monkeypatch):
+    s, config, params, alloc = setup
+    state = ppo.init_state(jax.random.key(0), s, config).replace(params=params)
+    checkpoint.save(tmp_path / "one", state, config, s)
+    h2 = np.asarray(s.g)
+    loaded = OnlineAllocator.from_checkpoint(tmp_path / "one")
+    alloc.reset()
+    np.testing.assert_array_equal(loaded.allocate(h2), alloc.allocate(h2))
+    with pytest.raises(ValueError, match="seed_index"):
+        OnlineAllocator.from_checkpoint(tmp_path / "one", seed_index=1)
+    # a seed batch of two agents (as checkpoint.load returns it): seed_index picks one
+    neg_params = jax.tree.map(lambda p: -p, params)
+    batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), state, state.replace(params=neg_params))
+    monkeypatch.setattr(checkpoint, "load", lambda path: (batch, config, s))
+    second = OnlineAllocator.from_checkpoint(tmp_path / "two", seed_index=1)
+    neg = OnlineAllocator(neg_params, config, s)
+    np.testing.assert_array_equal(second.allocate(h2), neg.allocate(h2))
+    assert not np.allclose(neg.allocate(h2), alloc.allocate(h2))
+    with pytest.raises(ValueError, match="batched"):
+        OnlineAllocator(batch, config, s)
