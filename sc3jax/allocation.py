@@ -409,3 +409,22 @@ def policy_scheme(actor: Callable[[Observation], Array]) -> Scheme:
         return action_to_bandwidth(action, scenario.B_max)
 
     return scheme
+
+
+def schedule_to_bandwidth(mask: Array, B_max: Array) -> Array:
+    """Transmission schedule → bandwidths (SPEC §3 `scheduling`): the sensors with
+    mask_k > 0.5 split B_max equally, the others get 0; none scheduled → B = 0 for all
+    (no transmission this cycle). `mask` (..., K); leading axes are kept."""
+    active = (mask > 0.5).astype(jnp.result_type(mask, float))
+    n = jnp.sum(active, axis=-1, keepdims=True)
+    return active * (B_max / jnp.maximum(n, 1.0))
+
+
+def schedule_scheme(actor: Callable[[Observation], Array]) -> Scheme:
+    """A trained scheduling actor (obs -> 0/1 mask (K,)) as a scheme: B =
+    `schedule_to_bandwidth` of the actor's mask on the hub's observation."""
+
+    def scheme(key: Array, state: EnvState, scenario: Scenario) -> Array:
+        return schedule_to_bandwidth(actor(observe(state, scenario)), scenario.B_max)
+
+    return scheme

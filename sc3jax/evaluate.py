@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sc3jax import env, ppo
-from sc3jax.allocation import Scheme, get_scheme, policy_scheme
+from sc3jax.allocation import Scheme, get_scheme
 from sc3jax.scenario import Scenario
 
 Array = jax.Array
@@ -157,7 +157,7 @@ def evaluate(
 
 @functools.partial(jax.jit, static_argnames=("config", "episodes"))
 def _evaluate_agent_jit(scenario, state, config, key, episodes):
-    scheme = policy_scheme(ppo.make_actor(state, config))
+    scheme = ppo.agent_scheme(state, config)
     metrics = episode_metrics(scenario, scheme, key, episodes)
     return summarize(metrics), metrics["cost"]
 

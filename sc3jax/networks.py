@@ -16,6 +16,10 @@ to 0 (diagonal Gaussian policy), and use SB3's orthogonal initialisation: gain
 √2 for every hidden layer (feature extractor included), 0.01 for the policy
 head, 1 for the value head, zero biases.
 
+For a scheduling agent (`PPOConfig.action="scheduling"`) the actor head's K outputs
+are read as Bernoulli logits (one per sensor: transmit or not) and ``log_std`` is
+unused; the networks are the same.
+
 Parameters are the Flax variables pytree ``{"params": {...}}`` returned by
 `init_params`; `apply` maps (params, observation) to (mean, log_std, value).
 Leading batch axes of the observation are kept (mean (..., K), value (...)).

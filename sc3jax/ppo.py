@@ -7,6 +7,7 @@ Table II, Algorithm 1).
     states, metrics = train_many(keys, scenarios, config)  # vmap over a leading axis
     action = policy_action(state.params, obs, config, state.obs_stats)
     actor = make_actor(state, config)                      # obs -> action
+    scheme = agent_scheme(state, config)                   # (key, env state, scenario) -> B
 
 Everything (rollouts, GAE, all epochs of all updates) runs as one `lax.scan` over
 updates inside one `jit`; `train` is a pure function of (key, scenario), so
@@ -26,6 +27,14 @@ Algorithm, following Stable-Baselines3 (SB3) wherever the paper is silent:
   no value clipping), entropy bonus ent_coef · H;
 - optimiser: optax.chain(clip_by_global_norm(max_grad_norm), adam(lr, eps));
   `epochs` passes over the rollout in shuffled minibatches of `minibatch_size`.
+
+Scheduling (`PPOConfig.action="scheduling"`, SPEC §3 `scheduling`): the actor head's K
+outputs are Bernoulli logits ℓ; the sampled 0/1 mask m (sensor k transmits iff m_k = 1)
+goes to the environment as B = `allocation.schedule_to_bandwidth(m, B_max)` (equal split
+over the active sensors, B = 0 when none is active) through `env.step_bandwidth`;
+log π(m|o) = Σ_k log Bernoulli(m_k; σ(ℓ_k)), entropy Σ_k H(σ(ℓ_k)); the deterministic
+action is m = (ℓ > 0). The network's `log_std` is then unused. The default
+`action="allocation"` is the Gaussian policy above, unchanged.
 
 Rewards (`PPOConfig.reward`): "sampled" is the environment's r_t = −c_t;
 "expected" is −(tr(S V) + tr(M P_t)), the per-cycle cost the LQG separation
@@ -62,7 +71,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from sc3jax import env, networks
+from sc3jax import allocation, env, networks
 from sc3jax.env import EnvState, Observation
 from sc3jax.scenario import Scenario
 
@@ -70,6 +79,10 @@ Array = jax.Array
 Params = Any
 
 REWARDS = ("sampled", "expected")
+#: Action types (`PPOConfig.action`): "allocation" — a diagonal Gaussian a ∈ R^K mapped to
+#: bandwidths by the paper's eq. B_k (SPEC §3 `drl`); "scheduling" — K Bernoulli actions
+#: (which sensors transmit), active sensors split B_max equally (SPEC §3 `scheduling`).
+ACTIONS = ("allocation", "scheduling")
 LOG_2PI = math.log(2 * math.pi)
 
 
@@ -111,6 +124,7 @@ class PPOConfig:
     normalize_obs: bool = False
     obs_clip: float = 10.0  # SB3 VecNormalize clip_obs
     progress_every: int = 0  # host progress line every N updates (0: silent), see _report_progress
+    action: str = "allocation"  # ACTIONS
 
     def __post_init__(self) -> None:
         def check(ok: bool, name: str, rule: str) -> None:
@@ -157,6 +171,7 @@ class PPOConfig:
         )
         check(self.network in networks.NETWORKS, "network", f"must be one of {networks.NETWORKS}")
         check(self.reward in REWARDS, "reward", f"must be one of {REWARDS}")
+        check(self.action in ACTIONS, "action", f"must be one of {ACTIONS}")
         check(
             self.total_steps >= self.batch_size,
             "total_steps",
@@ -278,6 +293,19 @@ def gaussian_entropy(log_std: Array) -> Array:
     return jnp.sum(0.5 + 0.5 * LOG_2PI + log_std, axis=-1)
 
 
+def bernoulli_log_prob(mask: Array, logits: Array) -> Array:
+    """Σ_k log Bernoulli(m_k; σ(ℓ_k)) = Σ_k [m_k log σ(ℓ_k) + (1 − m_k) log σ(−ℓ_k)]."""
+    return jnp.sum(
+        mask * jax.nn.log_sigmoid(logits) + (1.0 - mask) * jax.nn.log_sigmoid(-logits), axis=-1
+    )
+
+
+def bernoulli_entropy(logits: Array) -> Array:
+    """Entropy of K independent Bernoullis, Σ_k [softplus(ℓ_k) − σ(ℓ_k) ℓ_k]
+    (= Σ_k −p log p − (1 − p) log(1 − p), p = σ(ℓ))."""
+    return jnp.sum(jax.nn.softplus(logits) - jax.nn.sigmoid(logits) * logits, axis=-1)
+
+
 def compute_gae(
     rewards: Array,
     values: Array,
@@ -336,13 +364,17 @@ def ppo_loss(
     mean, log_std, value = networks.apply(
         params, batch.obs, config.network, action_dim, config.hidden
     )
-    log_prob = gaussian_log_prob(batch.action, mean, log_std)
+    if config.action == "scheduling":  # `mean` is the actor head's K logits
+        log_prob = bernoulli_log_prob(batch.action, mean)
+        entropy = jnp.mean(bernoulli_entropy(mean))
+    else:
+        log_prob = gaussian_log_prob(batch.action, mean, log_std)
+        entropy = gaussian_entropy(log_std)
     log_ratio = log_prob - batch.log_prob
     ratio = jnp.exp(log_ratio)
     adv = normalize_advantages(batch.advantage) if config.normalize_advantages else batch.advantage
     policy_loss = clipped_surrogate(ratio, adv, config.clip)
     value_loss = jnp.mean((value - batch.ret) ** 2)
-    entropy = gaussian_entropy(log_std)
     loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * entropy
     aux = {
         "policy_loss": policy_loss,
@@ -436,6 +468,26 @@ def init_state(key: Array, scenario: Scenario, config: PPOConfig) -> TrainState:
     )
 
 
+def _step_schedule_autoreset(
+    key: Array, state: EnvState, mask: Array, scenario: Scenario
+) -> tuple[EnvState, Observation, Array, Array, dict[str, Any]]:
+    """`env.step_autoreset` for a scheduling action: the 0/1 mask (K,) → bandwidths
+    (`allocation.schedule_to_bandwidth`) → `env.step_bandwidth`; same key splits."""
+    k_step, k_reset = jax.random.split(key)
+    B = allocation.schedule_to_bandwidth(mask, scenario.B_max)
+    next_state, obs, reward, done, info = env.step_bandwidth(k_step, state, B, scenario)
+    reset_state, reset_obs = env.reset(k_reset, scenario)
+    pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
+    info = {**info, "final_obs": obs}
+    return (
+        jax.tree.map(pick, reset_state, next_state),
+        jax.tree.map(pick, reset_obs, obs),
+        reward,
+        done,
+        info,
+    )
+
+
 def collect_rollout(
     key: Array, state: TrainState, scenario: Scenario, config: PPOConfig
 ) -> tuple[TrainState, Transition]:
@@ -448,7 +500,9 @@ def collect_rollout(
     N, T, K = config.num_envs, config.num_steps, scenario.num_sensors
     dtype = scenario.P1.dtype
     tr_SV = jnp.trace(scenario.S @ scenario.V)
-    step_envs = jax.vmap(env.step_autoreset, in_axes=(0, 0, 0, None))
+    scheduling = config.action == "scheduling"
+    step_fn = _step_schedule_autoreset if scheduling else env.step_autoreset
+    step_envs = jax.vmap(step_fn, in_axes=(0, 0, 0, None))
     params = state.params
 
     def env_step(carry: tuple, x: tuple[Array, Array]) -> tuple[tuple, Transition]:
@@ -458,10 +512,16 @@ def collect_rollout(
             stats = stats.update(obs)
         pobs = _maybe_normalize(stats, obs, config)
         mean, log_std, value = _apply(params, pobs, config)
-        action = mean + jnp.exp(log_std) * noise
-        log_prob = gaussian_log_prob(action, mean, log_std)  # of the unclipped sample
+        if scheduling:  # noise ~ U[0, 1): m_k = 1 with probability σ(ℓ_k)
+            action = (noise < jax.nn.sigmoid(mean)).astype(dtype)
+            log_prob = bernoulli_log_prob(action, mean)
+            env_action = action
+        else:
+            action = mean + jnp.exp(log_std) * noise
+            log_prob = gaussian_log_prob(action, mean, log_std)  # of the unclipped sample
+            env_action = jnp.clip(action, -1.0, 1.0)
         env_state, next_obs, reward, done, info = step_envs(
-            env_keys, env_state, jnp.clip(action, -1.0, 1.0), scenario
+            env_keys, env_state, env_action, scenario
         )
         expected = tr_SV + info["expected_cost"]
         train_reward = -expected if config.reward == "expected" else reward
@@ -487,7 +547,10 @@ def collect_rollout(
         return (stats, env_state, next_obs, ep_ret, ep_len), tr
 
     k_noise, k_env = jax.random.split(key)
-    noise = jax.random.normal(k_noise, (T, N, K), dtype)
+    if scheduling:
+        noise = jax.random.uniform(k_noise, (T, N, K), dtype)
+    else:
+        noise = jax.random.normal(k_noise, (T, N, K), dtype)
     env_keys = jax.random.split(k_env, T * N).reshape(T, N)
     carry = (
         state.obs_stats,
@@ -643,7 +706,8 @@ def policy_action(
     config: PPOConfig,
     obs_stats: RunningStats | None = None,
 ) -> Array:
-    """Deterministic action: the Gaussian mean μ(o) clipped to [−1, 1] (SPEC §3 `drl`).
+    """Deterministic action: the Gaussian mean μ(o) clipped to [−1, 1] (SPEC §3 `drl`);
+    for `action="scheduling"` the 0/1 mask `logits > 0` (the most likely schedule).
 
     `obs` may carry leading batch axes. `obs_stats` (the train state's) is required
     when the agent was trained with `normalize_obs`, ignored otherwise.
@@ -651,10 +715,23 @@ def policy_action(
     if config.normalize_obs and obs_stats is None:
         raise ValueError("policy_action: config.normalize_obs is set, pass the obs_stats")
     mean, _, _ = _apply(params, _maybe_normalize(obs_stats, obs, config), config)
+    if config.action == "scheduling":
+        return (mean > 0).astype(mean.dtype)
     return jnp.clip(mean, -1.0, 1.0)
 
 
 def make_actor(state: TrainState, config: PPOConfig) -> Callable[[Observation], Array]:
-    """The trained actor as a function obs -> action (deterministic, normalisation included)."""
+    """The trained actor as a function obs -> action (deterministic, normalisation included):
+    an allocation action in [−1, 1]^K, or a 0/1 schedule mask for `action="scheduling"`."""
     params, stats = state.params, state.obs_stats
     return lambda obs: policy_action(params, obs, config, stats)
+
+
+def agent_scheme(state: TrainState, config: PPOConfig) -> allocation.Scheme:
+    """The trained agent as an allocation scheme (key, EnvState, scenario) -> B, for either
+    action type: `allocation.policy_scheme` (eq. B_k) of the actor, or
+    `allocation.schedule_scheme` (equal split over the scheduled sensors)."""
+    actor = make_actor(state, config)
+    if config.action == "scheduling":
+        return allocation.schedule_scheme(actor)
+    return allocation.policy_scheme(actor)

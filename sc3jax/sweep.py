@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from sc3jax import ppo
-from sc3jax.allocation import get_scheme, policy_scheme
+from sc3jax.allocation import get_scheme
 from sc3jax.evaluate import episode_metrics, summarize
 from sc3jax.scenario import Scenario, make_scenario, paper_scenario, stack
 
@@ -255,9 +255,7 @@ def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, see
     states, curves = ppo.train_many(keys, scenarios, config)
 
     def metrics_of(state, scn):
-        return episode_metrics(
-            scn, policy_scheme(ppo.make_actor(state, config)), eval_key, episodes
-        )
+        return episode_metrics(scn, ppo.agent_scheme(state, config), eval_key, episodes)
 
     metrics = jax.vmap(metrics_of)(states, scenarios)
     per_seed = jax.vmap(summarize)(metrics)
@@ -265,11 +263,18 @@ def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, see
     return states, curves, per_seed, pooled
 
 
-def drl_runner(config: ppo.PPOConfig, seeds: int = 3, episodes: int = 1000, train_seed: int = 0):
+def drl_runner(
+    config: ppo.PPOConfig,
+    seeds: int = 3,
+    episodes: int = 1000,
+    train_seed: int = 0,
+    name: str = "drl",
+):
     """The `drl` hook of `run_sweep`: trains `seeds` PPO agents per grid point (one
     vmapped program over points × seeds), evaluates each with the deterministic actor on
-    the evaluation draws of the baselines, and returns rows `drl` (per-episode costs
-    averaged over seeds, CI over episodes) and `drl_seed<i>`."""
+    the evaluation draws of the baselines, and returns rows `name` (per-episode costs
+    averaged over seeds, CI over episodes) and `<name>_seed<i>`. `config.action` picks
+    the agent type (e.g. name="scheduling" with action="scheduling")."""
 
     def run(points: list[dict], stacked: Scenario, key: Array) -> list[dict]:
         P = stacked.Phi.shape[0]
@@ -280,10 +285,10 @@ def drl_runner(config: ppo.PPOConfig, seeds: int = 3, episodes: int = 1000, trai
             keys, reps, key, config, episodes, P, seeds
         )
         per_seed, pooled = jax.device_get((per_seed, pooled))
-        rows = _rows(points, "drl", {k: v[: len(points)] for k, v in pooled.items()}, seeds)
+        rows = _rows(points, name, {k: v[: len(points)] for k, v in pooled.items()}, seeds)
         for i in range(seeds):
             sub = {k: v[i::seeds][: len(points)] for k, v in per_seed.items()}
-            rows += _rows(points, f"drl_seed{i}", sub, seeds=1)
+            rows += _rows(points, f"{name}_seed{i}", sub, seeds=1)
         return rows
 
     return run
