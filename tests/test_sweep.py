@@ -108,3 +108,27 @@ def test_sweep_cli_with_toml_grid(tmp_path):
     meta = json.loads((out / "sweep.json").read_text())
     assert meta["config"]["grid"]["axes"] == {"B_max": [40e3, 60e3], "sigma_w2": [0.1, 0.5]}
     assert main(["sweep", "--grid", "bogus=1", "--out", str(out)]) == 2
+
+
+def test_drl_grid_equals_single_train_and_evaluate(tmp_path):
+    """2x2 grid with drl == four separate ppo.train + evaluate_agent runs (same keys)."""
+    from sc3jax import ppo
+    from sc3jax.evaluate import evaluate_agent
+    from sc3jax.sweep import drl_runner
+
+    config = ppo.PPOConfig(total_steps=512, num_steps=256, minibatch_size=128, epochs=2,
+                           **ppo.PRESETS["tuned"])  # fmt: skip
+    runner = drl_runner(config, seeds=1, episodes=32, train_seed=5)
+    rows = run_sweep(GRID, ["drl"], tmp_path, episodes=32, chunk_size=4, progress=False,
+                     drl=runner)  # fmt: skip
+    pooled_rows = [r for r in rows if r["scheme"] == "drl"]
+    assert len(pooled_rows) == 4
+    train_key = jax.random.split(jax.random.key(5), 1)[0]
+    for row in pooled_rows:
+        scn = GRID.scenario({k: row[k] for k in GRID.axes})
+        state, _ = ppo.train(train_key, scn, config)
+        single = evaluate_agent(scn, state, config, jax.random.PRNGKey(0), episodes=32)
+        np.testing.assert_allclose(row["cost_mean"], single.cost_mean, rtol=2e-3)
+        np.testing.assert_allclose(
+            [row[f"share_{k}"] for k in range(4)], single.bandwidth_share, rtol=2e-3, atol=1e-4
+        )
