@@ -24,6 +24,13 @@ def symmetrize(A: Array) -> Array:
     return 0.5 * (A + jnp.swapaxes(A, -1, -2))
 
 
+def safe_sqrt(x: Array) -> Array:
+    """√x with a zero (not NaN) gradient at x = 0: a silent sensor (π = 0) must not poison
+    gradients through the loop with 0·∞."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
 def dare(Phi: Array, Gamma: Array, Q: Array, R: Array) -> Array:
     """Stabilising solution S of the discrete algebraic Riccati equation.
 
@@ -85,7 +92,7 @@ def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
     Returns (Kw, Cw) with Kw = P Cw^T S^{-1} the gain on the whitened innovation;
     a sensor with π_k = 0 has a zero row in Cw, so its gain column is exactly 0.
     """
-    Cw = jnp.sqrt(pi)[:, None] * C
+    Cw = safe_sqrt(pi)[:, None] * C
     S = Cw @ P @ Cw.T + jnp.eye(C.shape[0], dtype=P.dtype)
     # S ⪰ I is SPD and well conditioned: Cholesky is exact enough and, for these tiny
     # batched systems on CPU, ~1.5-2x faster than an LU solve.
@@ -97,7 +104,7 @@ def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
 def kalman_gain(P: Array, C: Array, pi: Array) -> Array:
     """Kalman gain K_t (n, K) of paper eq. (K_t), from noise precisions π (K,)."""
     Kw, _ = kalman_gain_whitened(P, C, pi)
-    return Kw * jnp.sqrt(pi)[None, :]
+    return Kw * safe_sqrt(pi)[None, :]
 
 
 def kalman_update(

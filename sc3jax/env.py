@@ -140,7 +140,7 @@ def step_bandwidth(
     n, K = s.num_states, s.num_sensors
     D, pi = link_precision(B, state, s)
     z = jax.random.normal(k_meas, (K,), state.x.dtype)
-    innovation_w = jnp.sqrt(pi) * (s.C @ (state.x - state.xhat)) + z
+    innovation_w = control.safe_sqrt(pi) * (s.C @ (state.x - state.xhat)) + z
     x_post, P_post = control.kalman_update(state.xhat, state.P, s.C, pi, innovation_w)
     u = -s.G @ x_post
     state_cost = state.x @ s.Q @ state.x

@@ -386,3 +386,16 @@ def test_cov_sqrt(x64):
     L = np.asarray(env.cov_sqrt(jnp.asarray(A)))
     np.testing.assert_allclose(L @ L.T, A, atol=1e-12)
     assert np.all(np.isfinite(L))
+
+
+def test_gradient_through_step_is_finite_below_onset():
+    """A sensor with a tiny bandwidth below its rate onset (π = 0) must give finite
+    gradients (no 0·∞ from √π): the loop is used with analytic policy gradients."""
+    s = paper_scenario()
+    st, _ = env.reset(jax.random.PRNGKey(0), s)
+
+    def reward(a):
+        return env.step(jax.random.PRNGKey(1), st, a, s)[2]
+
+    for a in ([-0.999, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.3, -0.2, 0.9, -0.99999]):
+        assert np.all(np.isfinite(jax.grad(reward)(jnp.asarray(a))))
