@@ -164,3 +164,13 @@ class SC3GymEnv(gym.Env):
 
 if ENV_ID not in gym.registry:
     gym.register(ENV_ID, entry_point="sc3jax.interop:SC3GymEnv")
+
+
+def __getattr__(name: str):
+    """`SC3BraxEnv` lives in `sc3jax.brax_env` and is imported on first use only: importing
+    brax pulls in mujoco and prints warnings."""
+    if name in ("SC3BraxEnv", "brax_scheme"):
+        from sc3jax import brax_env
+
+        return getattr(brax_env, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
