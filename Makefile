@@ -28,5 +28,15 @@ run: install
 evaluate: install
 	.venv/bin/sc3jax evaluate --b-max 50000 --episodes 1000 --seed 0
 
+.PHONY: reproduce reproduce-quick
+
+# Every figure of SPEC §5 (experiments/reproduce.py: one process, shared compilations):
+# full budgets into runs/<figure>, or --quick smoke budgets into runs/quick/<figure>.
+reproduce: install
+	$(PY) -m experiments.reproduce
+
+reproduce-quick: install
+	$(PY) -m experiments.reproduce --quick
+
 clean:
 	rm -rf .venv build *.egg-info

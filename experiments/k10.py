@@ -1,0 +1,39 @@
+"""Figure: average LQR cost per cycle vs B_max with K = n = 10 sensors (paper Fig. "K=10").
+
+    python -m experiments.k10 [--quick] [--out DIR] [--seed 0]
+
+System `k10` (K = n = m = 10, Φ with N(0, 1) entries scaled to spectral radius 1.1,
+Γ = C = V = I; see sc3jax.scenario.paper_scenario), B_max ∈ B_MAX below (--quick: two of
+them); schemes as cost_vs_bmax, log y. With 10 sensors each gets a quarter of the
+four-sensor share, so the informative range lies at larger budgets than in cost_vs_bmax.
+Writes k10.{csv,png,json} to DIR (runs/k10).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from experiments import common
+
+NAME = "k10"
+B_MAX = tuple(k * 1e3 for k in (10, 20, 30, 50, 75, 100, 150, 200))
+QUICK_B_MAX = (20e3, 100e3)
+SPEC = common.SweepSpec(axes={"B_max": B_MAX}, quick={"B_max": QUICK_B_MAX}, system="k10")
+FIGURE = common.CostFigure(
+    name=NAME,
+    description="LQR cost vs bandwidth budget, K = n = 10",
+    spec=SPEC,
+    x="B_max",
+    xlabel="bandwidth budget $B_{max}$ (kHz)",
+    x_transform=lambda v: v / 1e3,
+    table_label="B_max kHz",
+)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    return common.run_cost_figure(FIGURE, argv)
+
+
+if __name__ == "__main__":
+    main()
