@@ -45,13 +45,13 @@ FIGURE = common.ShareFigure(
     xlabel="large-scale channel gain of sensor 1, $g_1$",
     group="system",
     labels={
-        "paper": "$\\Phi_1$ (paper, coupled)",
-        "phi2": "$\\Phi_2$ = diag(1.5)",
-        "phi3": "$\\Phi_3$ (block diagonal)",
-    },  # fmt: skip
+        "paper": "Φ1 (paper, coupled)",
+        "phi2": "Φ2 = diag(1.5, 1.5, 1.5, 1.5)",
+        "phi3": "Φ3 (block diagonal)",
+    },
     logx=True,
     table_label="g_1",
-    reference_x=8.8e-14,
+    reference_x=8.8e-14,  # g_1 of the default scenario (scenario_seed 0)
     reference_label="default $g_1$",
 )
 

@@ -585,7 +585,7 @@ def run_share_figure(fig: ShareFigure, argv: Sequence[str] | None = None) -> dic
         line = f"{xv:>12.4g}"
         for g in groups:
             r = by.get((xv, g))
-            text = (f"{r['share_0']:.3f} ± {r['share_0_ci95']:.2g} [{_fmt_cost(r)}]"
+            text = (f" {r['share_0']:.3f} ± {r['share_0_ci95']:.2g} [{_fmt_cost(r)}]"
                     if r else "-")  # fmt: skip
             line += f"{text:>36}"
         lines.append(line)

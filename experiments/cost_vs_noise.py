@@ -3,8 +3,12 @@
 
     python -m experiments.cost_vs_noise [--quick] [--out DIR] [--seed 0]
 
-σ_w² ∈ {0.01, 0.05, 0.1, 0.2, 0.5}, the same for every sensor (axis `sigma_w2`; 0.1 is
-the default; --quick: {0.05, 0.2}) at B_max = 50 kHz; schemes as cost_vs_bmax; log x.
+σ_w² ∈ {0.01, 0.1, 0.5, 1, 2, 5, 10}, the same for every sensor (axis `sigma_w2`; 0.1 is
+the default; --quick: {0.1, 2}) at B_max = 50 kHz; schemes as cost_vs_bmax; log x.
+The range is wide on purpose: at 50 kHz the quantisation noise of the coded readings
+dominates, and measured with the baselines (1000 episodes) 0.01 → 0.5 moves the cost of
+equal only from 5.6 to 6.4, while 0.5 → 10 takes it to 18.6 (communication: 8.8 → 34,
+25% diverged; sensing 4.2 → 7.5).
 Writes cost_vs_noise.{csv,png,json} to DIR (runs/cost_vs_noise).
 """
 
@@ -16,8 +20,8 @@ from typing import Any
 from experiments import common
 
 NAME = "cost_vs_noise"
-SIGMA_W2 = (0.01, 0.05, 0.1, 0.2, 0.5)
-QUICK_SIGMA_W2 = (0.05, 0.2)
+SIGMA_W2 = (0.01, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0)
+QUICK_SIGMA_W2 = (0.1, 2.0)
 SPEC = common.SweepSpec(axes={"sigma_w2": SIGMA_W2}, quick={"sigma_w2": QUICK_SIGMA_W2})
 FIGURE = common.CostFigure(
     name=NAME,

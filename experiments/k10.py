@@ -3,9 +3,12 @@
     python -m experiments.k10 [--quick] [--out DIR] [--seed 0]
 
 System `k10` (K = n = m = 10, Φ with N(0, 1) entries scaled to spectral radius 1.1,
-Γ = C = V = I; see sc3jax.scenario.paper_scenario), B_max ∈ B_MAX below (--quick: two of
-them); schemes as cost_vs_bmax, log y. With 10 sensors each gets a quarter of the
-four-sensor share, so the informative range lies at larger budgets than in cost_vs_bmax.
+Γ = C = V = I; see sc3jax.scenario.paper_scenario), B_max ∈ {10, 20, 30, 50, 75, 100,
+150, 200} kHz (--quick: {20, 100}); schemes as cost_vs_bmax, log y. Measured with the
+baselines (1000 episodes at ≥ 50 kHz, 200 below): this system (spectral radius 1.1,
+V = I) is easier than the four-sensor one, no baseline diverges even at 10 kHz, and the
+schemes differ most at 10-50 kHz (equal / greedy = 3.5 at 10 kHz, 1.23 at 50 kHz, 1.11
+at 200 kHz); communication beats sensing up to ~40 kHz, sensing wins above.
 Writes k10.{csv,png,json} to DIR (runs/k10).
 """
 
