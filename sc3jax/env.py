@@ -183,17 +183,17 @@ def step(
     return step_bandwidth(key, state, action_to_bandwidth(action, scenario.B_max), scenario)
 
 
-def step_autoreset(
-    key: Array, state: EnvState, action: Array, scenario: Scenario
+def step_bandwidth_autoreset(
+    key: Array, state: EnvState, B: Array, scenario: Scenario
 ) -> tuple[EnvState, Observation, Array, Array, dict[str, Any]]:
-    """`step`, then a fresh `reset` where the episode ended (for trainers).
+    """`step_bandwidth`, then a fresh `reset` where the episode ended (for trainers).
 
     The returned obs/state are the next episode's first ones where done; the
     pre-reset observation is in info["final_obs"] (needed to bootstrap the
     value at truncation).
     """
     k_step, k_reset = jax.random.split(key)
-    next_state, obs, reward, done, info = step(k_step, state, action, scenario)
+    next_state, obs, reward, done, info = step_bandwidth(k_step, state, B, scenario)
     reset_state, reset_obs = reset(k_reset, scenario)
     pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
     info = {**info, "final_obs": obs}
@@ -204,3 +204,11 @@ def step_autoreset(
         done,
         info,
     )
+
+
+def step_autoreset(
+    key: Array, state: EnvState, action: Array, scenario: Scenario
+) -> tuple[EnvState, Observation, Array, Array, dict[str, Any]]:
+    """`step` with auto-reset (see `step_bandwidth_autoreset`)."""
+    B = action_to_bandwidth(action, scenario.B_max)
+    return step_bandwidth_autoreset(key, state, B, scenario)

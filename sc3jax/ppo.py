@@ -473,19 +473,8 @@ def _step_schedule_autoreset(
 ) -> tuple[EnvState, Observation, Array, Array, dict[str, Any]]:
     """`env.step_autoreset` for a scheduling action: the 0/1 mask (K,) → bandwidths
     (`allocation.schedule_to_bandwidth`) → `env.step_bandwidth`; same key splits."""
-    k_step, k_reset = jax.random.split(key)
     B = allocation.schedule_to_bandwidth(mask, scenario.B_max)
-    next_state, obs, reward, done, info = env.step_bandwidth(k_step, state, B, scenario)
-    reset_state, reset_obs = env.reset(k_reset, scenario)
-    pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
-    info = {**info, "final_obs": obs}
-    return (
-        jax.tree.map(pick, reset_state, next_state),
-        jax.tree.map(pick, reset_obs, obs),
-        reward,
-        done,
-        info,
-    )
+    return env.step_bandwidth_autoreset(key, state, B, scenario)
 
 
 def collect_rollout(
