@@ -190,7 +190,8 @@ def run_sweep(
     mesh = grid_mesh()
     chunk_size = math.ceil(chunk_size / mesh.size) * mesh.size  # divides over the devices
     fingerprint = _fingerprint({"grid": grid.to_dict(), "schemes": list(schemes), "seed": seed,
-                                "episodes": episodes, "chunk_size": chunk_size})  # fmt: skip
+                                "episodes": episodes, "chunk_size": chunk_size,
+                                "drl": getattr(drl, "settings", None)})  # fmt: skip
     key = jax.random.PRNGKey(seed)
     num_chunks = math.ceil(len(points) / chunk_size)
     rows: list[dict] = []
@@ -291,4 +292,7 @@ def drl_runner(
             rows += _rows(points, f"{name}_seed{i}", sub, seeds=1)
         return rows
 
+    # Part of run_sweep's chunk fingerprint: chunks of another agent config are not reused.
+    run.settings = {"config": dataclasses.asdict(config), "seeds": seeds, "episodes": episodes,
+                    "train_seed": train_seed, "name": name}  # fmt: skip
     return run
