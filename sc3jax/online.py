@@ -27,10 +27,12 @@ and `allocate` separately. u is the same either way.
 
 Underneath are pure module-level jitted functions (`allocate_fn`,
 `update_fn`, `update_whitened_fn`, `cycle_fn`) with the actor parameters,
-the scenario and the twin (x̂, P) passed explicitly (compiled once per
-config and shapes, shared by all allocators); the class only holds the twin
-and the last update's info (`info`: throughput, precision π, posterior x̂_t,
-P_t, expected_cost).
+the scenario and the twin (x̂, P) passed explicitly, for functional use.
+The class holds the twin and the last update's info (`info`: throughput,
+precision π, posterior x̂_t, P_t, expected_cost) and compiles its own copies
+of these functions with the parameters and the scenario closed over, and
+with the info packed into one array: at a few µs of dispatch per argument
+or result leaf, that halves the per-cycle latency (experiments/bench_online.py).
 """
 
 from __future__ import annotations
@@ -127,12 +129,48 @@ def update_whitened_fn(scenario, xhat, P, innovation_w, B, h2):
     return make_update(scenario, whitened=True)(xhat, P, innovation_w, B, h2)
 
 
+def make_cycle(actor: Callable[[env.Observation], Array], scenario: Scenario) -> Callable:
+    """Pure ``cycle(xhat, P, y, B, h2, h2_next) -> (u, xhat_next, P_next, B_next, info)``:
+    `make_update` of this cycle, then `make_allocate` of the next on the new prior."""
+    update, allocate = make_update(scenario), make_allocate(actor, scenario)
+
+    def cycle(xhat: Array, P: Array, y: Array, B: Array, h2: Array, h2_next: Array):
+        u, xhat_next, P_next, info = update(xhat, P, y, B, h2)
+        return u, xhat_next, P_next, allocate(xhat_next, P_next, h2_next), info
+
+    return cycle
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def cycle_fn(params, obs_stats, scenario, xhat, P, y, B, h2, h2_next, *, config):
     """Jitted update of this cycle then allocate of the next: (u, xhat_next, P_next, B_next)."""
-    u, xhat_next, P_next, _ = make_update(scenario)(xhat, P, y, B, h2)
-    actor = _actor(params, obs_stats, config)
-    return u, xhat_next, P_next, make_allocate(actor, scenario)(xhat_next, P_next, h2_next)
+    cycle = make_cycle(_actor(params, obs_stats, config), scenario)
+    return cycle(xhat, P, y, B, h2, h2_next)[:4]
+
+
+_INFO_KEYS = ("throughput", "precision", "x_post", "P_post", "expected_cost")
+
+
+def _packed_info(fn: Callable) -> Callable:
+    """`fn` with its last result (the info dict) flattened into one vector (one transfer)."""
+
+    def packed(*args):
+        *out, info = fn(*args)
+        return (*out, jnp.concatenate([jnp.ravel(info[k]) for k in _INFO_KEYS]))
+
+    return packed
+
+
+def _unpack_info(flat: np.ndarray, num_sensors: int, num_states: int) -> dict[str, np.ndarray]:
+    K, n = num_sensors, num_states
+    sizes = {"throughput": (K,), "precision": (K,), "x_post": (n,), "P_post": (n, n),
+             "expected_cost": ()}  # fmt: skip
+    info, start = {}, 0
+    for k in _INFO_KEYS:
+        size = int(np.prod(sizes[k]))
+        info[k] = flat[start : start + size].reshape(sizes[k])
+        start += size
+    return info
 
 
 class OnlineAllocator:
@@ -162,8 +200,11 @@ class OnlineAllocator:
             raise ValueError("OnlineAllocator: config.normalize_obs is set, pass the obs_stats")
         self.config, self.scenario = config, scenario
         self.params, self.obs_stats = params, obs_stats
-        self._actor_args = (params, obs_stats if config.normalize_obs else None, scenario)
-        self.info: dict[str, Any] = {}
+        actor = _actor(params, obs_stats if config.normalize_obs else None, config)
+        self._allocate = jax.jit(make_allocate(actor, scenario))
+        self._update = jax.jit(_packed_info(make_update(scenario)))
+        self._update_whitened = jax.jit(_packed_info(make_update(scenario, whitened=True)))
+        self._cycle = jax.jit(_packed_info(make_cycle(actor, scenario)))
 
         self._dtype = scenario.P1.dtype
         self._np_dtype = np.dtype(self._dtype)
@@ -181,8 +222,10 @@ class OnlineAllocator:
 
     # ------------------------------------------------------------------ twin
     def reset(self, xhat: Any = None, P: Any = None) -> None:
-        """Set the twin's prior (default x̂_{1|0} = 0, P_{1|0} = P1, as `env.reset`)."""
+        """Set the twin's prior (default x̂_{1|0} = 0, P_{1|0} = P1, as `env.reset`) and clear
+        `info`."""
         s = self.scenario
+        self._info_flat: Array | None = None
         self.xhat = (
             jnp.zeros((s.num_states,), self._dtype)
             if xhat is None
@@ -201,31 +244,35 @@ class OnlineAllocator:
         # while jnp.asarray costs ~90 µs of Python per array on CPU.
         return np.asarray(x, self._np_dtype)
 
+    @property
+    def info(self) -> dict[str, np.ndarray]:
+        """The last update's throughput D (bits), precision π (0 where no reading), posterior
+        x̂_t, P_t and expected_cost tr(M P_t), as NumPy arrays ({} before any update)."""
+        if self._info_flat is None:
+            return {}
+        s = self.scenario
+        return _unpack_info(np.asarray(self._info_flat), s.num_sensors, s.num_states)
+
     def allocate(self, h2: Any) -> np.ndarray:
         """Bandwidths B (K,) in Hz for this cycle's channel |h|² (K,)."""
-        B = allocate_fn(*self._actor_args, self.xhat, self.P, self._h(h2), config=self.config)
-        return np.asarray(B)
+        return np.asarray(self._allocate(self.xhat, self.P, self._h(h2)))
 
     def update(self, y: Any, B: Any, h2: Any) -> np.ndarray:
         """Readings ỹ (K,) (NaN = none) received with bandwidths B on channel h2 -> u (m,).
 
         Advances the twin to the next prior."""
         args = (self._h(y), self._h(B), self._h(h2))
-        u, self.xhat, self.P, self.info = update_fn(self.scenario, self.xhat, self.P, *args)
+        u, self.xhat, self.P, self._info_flat = self._update(self.xhat, self.P, *args)
         return np.asarray(u)
 
     def update_whitened(self, innovation_w: Any, B: Any, h2: Any) -> np.ndarray:
         """`update` from the whitened innovation √π (ỹ − C x̂) (K,) instead of ỹ."""
         args = (self._h(innovation_w), self._h(B), self._h(h2))
-        u, self.xhat, self.P, self.info = update_whitened_fn(
-            self.scenario, self.xhat, self.P, *args
-        )
+        u, self.xhat, self.P, self._info_flat = self._update_whitened(self.xhat, self.P, *args)
         return np.asarray(u)
 
     def cycle(self, y: Any, B: Any, h2: Any, h2_next: Any) -> tuple[np.ndarray, np.ndarray]:
         """`update(y, B, h2)` then `allocate(h2_next)` in one compiled call -> (u, B_next)."""
         args = (self._h(y), self._h(B), self._h(h2), self._h(h2_next))
-        u, self.xhat, self.P, B_next = cycle_fn(
-            *self._actor_args, self.xhat, self.P, *args, config=self.config
-        )
+        u, self.xhat, self.P, B_next, self._info_flat = self._cycle(self.xhat, self.P, *args)
         return np.asarray(u), np.asarray(B_next)

@@ -127,6 +127,26 @@ def test_cycle_fuses_update_and_allocate(setup):
     np.testing.assert_allclose(twin[1], alloc.twin[1], rtol=1e-6)
 
 
+def test_info_matches_the_functional_update(setup):
+    """The allocator's packed info unpacks to update_fn's info, after update and cycle."""
+    s, _, _, alloc = setup
+    h2 = np.asarray(s.g)
+    y = np.asarray([0.3, np.nan, -0.2, 0.7], np.float32)
+    alloc.reset()
+    assert alloc.info == {}
+    xhat, P = alloc.twin
+    B = alloc.allocate(h2)
+    *_, ref = update_fn(s, jnp.asarray(xhat), jnp.asarray(P), y, B, h2)
+    for step in (lambda: alloc.update(y, B, h2), lambda: alloc.cycle(y, B, h2, h2)):
+        alloc.reset()
+        step()
+        assert set(alloc.info) == set(ref)
+        for k, v in ref.items():
+            assert alloc.info[k].shape == np.shape(v), k
+            np.testing.assert_allclose(alloc.info[k], v, rtol=1e-6, atol=1e-9, err_msg=k)
+    assert alloc.info["precision"][1] == 0.0  # the missing reading
+
+
 def test_from_checkpoint(tmp_path, setup, monkeypatch):
     s, config, params, alloc = setup
     state = ppo.init_state(jax.random.key(0), s, config).replace(params=params)
