@@ -12,14 +12,10 @@ import csv
 import importlib
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root: `experiments`
-
-from experiments import common  # noqa: E402
+from experiments import common
 
 SCRIPTS = ("cost_vs_bmax", "state_input_cost", "throughput", "cost_vs_T", "cost_vs_power",
            "cost_vs_noise", "allocation_vs_gain", "allocation_vs_phi", "k10",
