@@ -492,8 +492,8 @@ def run_cost_figure(fig: CostFigure, argv: Sequence[str] | None = None) -> dict[
     shown = [r for r in rows if r["scheme"] in spec.schemes]
     paths = output_paths(out, fig.name)
     b = budget(args.quick)
-    title = fig.title or (f"{fig.description} ({b['episodes']} episodes, "
-                          f"DRL: {b['seeds']} seed(s) × {b['total_steps']:.3g} steps)")  # fmt: skip
+    title = fig.title or (f"{fig.description}\n({b['episodes']} episodes, "
+                          f"DRL: {b['seeds']} seed(s) × {b['total_steps']:,} steps)")  # fmt: skip
     plot_lines(shown, fig.x, "cost_mean", paths["png"], xlabel=fig.xlabel,
                ylabel="average LQR cost per cycle", title=title, x_transform=fig.x_transform,
                logy=fig.logy, logx=fig.logx)  # fmt: skip
@@ -572,7 +572,7 @@ def run_share_figure(fig: ShareFigure, argv: Sequence[str] | None = None) -> dic
     ax.set_ylim(0, min(1.0, max(0.5, 1.15 * top)))
     finish_axes(ax, fig.xlabel, "DRL bandwidth share of sensor 1, $B_1 / B_{max}$",
                 f"{fig.description}\n({b['episodes']} episodes; mean ± 95% CI over "
-                f"{b['seeds']} seed(s) × {b['total_steps']:.3g} steps)", logx=fig.logx)  # fmt: skip
+                f"{b['seeds']} seed(s) × {b['total_steps']:,} steps)", logx=fig.logx)  # fmt: skip
     save(plt_fig, paths["png"])
     groups = list(dict.fromkeys(r[fig.group] for r in shown))
     x_label = fig.table_label or fig.x

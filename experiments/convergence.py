@@ -114,7 +114,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     common.finish_axes(ax_c, "environment steps", "mean LQR cost per cycle", logy=True)
     _band(ax_r, rows, "episode_return", "PPO episode return (mean ± 95% CI)", "C0")
     common.finish_axes(ax_r, "environment steps", "episode return $\\sum_t (-c_t)$ (≤ 40 cycles)")
-    fig.suptitle(f"{DESCRIPTION}: {b['seeds']} seed(s) × {b['total_steps']:g} steps, "
+    fig.suptitle(f"{DESCRIPTION}: {b['seeds']} seed(s) × {b['total_steps']:,} steps, "
                  f"{config.batch_size} steps per update; eval {b['episodes']} episodes",
                  fontsize=10)  # fmt: skip
     common.save(fig, paths["png"])

@@ -45,7 +45,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         common.draw_lines(ax, shown, "B_max", metric, x_transform=khz, err=None)
         common.finish_axes(ax, cost_vs_bmax.FIGURE.xlabel, label, logy=True)  # fmt: skip
     fig.suptitle(f"{DESCRIPTION} ({b['episodes']} episodes, DRL: {b['seeds']} seed(s) × "
-                 f"{b['total_steps']:g} steps; no CI: total-cost CI in cost_vs_bmax)",
+                 f"{b['total_steps']:,} steps; no CI: total-cost CI in cost_vs_bmax)",
                  fontsize=10)  # fmt: skip
     common.save(fig, paths["png"])
     print(f"{DESCRIPTION}: mean per cycle over {b['episodes']} episodes"

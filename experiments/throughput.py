@@ -37,7 +37,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                       xlabel=cost_vs_bmax.FIGURE.xlabel,
                       ylabel="average sum throughput (bits per cycle)",
                       title=f"{DESCRIPTION} ({b['episodes']} episodes, DRL: {b['seeds']} "
-                            f"seed(s) × {b['total_steps']:g} steps)",
+                            f"seed(s) × {b['total_steps']:,} steps)",
                       x_transform=khz, err=None)  # fmt: skip
     print(f"{DESCRIPTION}: mean Σ_k D_k (bits per cycle) over {b['episodes']} episodes"
           f"{' (reused ' + str(result.sweep_dir) + ')' if result.reused else ''}")  # fmt: skip
