@@ -371,6 +371,9 @@ def finish_axes(
     ax.set_ylabel(ylabel)
     if logx:
         ax.set_xscale("log")
+    elif isinstance(ax.xaxis.get_major_formatter(), matplotlib.ticker.ScalarFormatter):
+        # env steps up to 4e5: a "1e5" offset instead of run-together tick labels
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
     if logy:
         ax.set_yscale("log")
     if title:
