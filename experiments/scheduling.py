@@ -5,10 +5,12 @@ allocation agent (`drl`: Gaussian action → paper eq. B_k), the PPO scheduling 
 (`scheduling`: K Bernoulli actions, the scheduled sensors split B_max equally) and
 equal allocation, all evaluated on the same draws.
 
-    python -m experiments.scheduling [--quick] [--out DIR] [--seed 0] [--preset paper]
+    python -m experiments.scheduling [--quick] [--out DIR] [--seed 0] [--preset tuned]
 
 Full mode: 3 training seeds per point, 4e5 steps each (SPEC §4), 1000 evaluation
-episodes. --quick: 2 points, 512 steps, 1 seed, 16 episodes (a smoke run).
+episodes; both agents use the "tuned" PPO preset, as the `drl` of every cost figure
+(--preset paper: SPEC §4's hyperparameters exactly). --quick: 2 points, 512 steps,
+1 seed, 16 episodes (a smoke run).
 Writes scheduling.csv, scheduling.png and scheduling.json to DIR (runs/scheduling).
 """
 
@@ -35,7 +37,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="tiny budgets (CI smoke run)")
     p.add_argument("--out", default=None, help="output directory (default runs/scheduling)")
     p.add_argument("--seed", type=int, default=0, help="evaluation / training seed")
-    p.add_argument("--preset", default="paper", choices=sorted(ppo.PRESETS),
+    p.add_argument("--preset", default="tuned", choices=sorted(ppo.PRESETS),
                    help="PPO preset shared by both agents (ppo.PRESETS)")  # fmt: skip
     p.add_argument("--B-max-khz", type=float, nargs="+", default=None,
                    help="override the B_max grid (kHz)")  # fmt: skip
