@@ -106,7 +106,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     common.plot_lines(
         main_rows, "B_max_khz", "cost_mean", out / f"{NAME}.png",
         xlabel="Bandwidth budget $B_{max}$ (kHz)", ylabel="Mean per-cycle cost",
-        title="Bandwidth allocation vs transmission scheduling", logy=True,
+        title="Bandwidth allocation vs transmission scheduling\n"
+        f"({budget['episodes']} episodes; {budget['seeds']} seed(s) × "
+        f"{budget['total_steps']:,} steps, preset {args.preset})", logy=True,
     )  # fmt: skip
     table = {
         f"{r['B_max_khz']:g}": {s: None for s in SCHEMES} for r in main_rows
