@@ -25,19 +25,18 @@ two). It is valid when the next channel estimate is known when the readings
 arrive (e.g. pilots carried with the data packets); otherwise call `update`
 and `allocate` separately. u is the same either way.
 
-Underneath are pure module-level jitted functions (`allocate_fn`,
-`update_fn`, `update_whitened_fn`, `cycle_fn`) with the actor parameters,
-the scenario and the twin (x̂, P) passed explicitly, for functional use.
-The class holds the twin and the last update's info (`info`: throughput,
-precision π, posterior x̂_t, P_t, expected_cost) and compiles its own copies
-of these functions with the parameters and the scenario closed over, and
-with the info packed into one array: at a few µs of dispatch per argument
-or result leaf, that halves the per-cycle latency (experiments/bench_online.py).
+Underneath are pure functions for functional use (`make_allocate`,
+`make_update`, `make_cycle`, and `update_fn`, the jitted update with the
+scenario and the twin (x̂, P) passed explicitly). The class holds the twin
+and the last update's info (`info`: throughput, precision π, posterior x̂_t,
+P_t, expected_cost) and jits these with the actor parameters and the scenario
+closed over and the info packed into one array: at a few µs of dispatch per
+argument or result leaf, that halves the per-cycle latency
+(experiments/bench_online.py).
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -111,22 +110,10 @@ def _actor(params: Any, obs_stats: Any, config: ppo.PPOConfig) -> Callable:
     return lambda obs: ppo.policy_action(params, obs, config, obs_stats)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def allocate_fn(params, obs_stats, scenario, xhat, P, h2, *, config):
-    """Jitted ``B = allocate(xhat, P, h2)`` of the actor (params, obs_stats, config)."""
-    return make_allocate(_actor(params, obs_stats, config), scenario)(xhat, P, h2)
-
-
 @jax.jit
 def update_fn(scenario, xhat, P, y, B, h2):
     """Jitted `make_update` on readings ỹ: (u, xhat_next, P_next, info)."""
     return make_update(scenario)(xhat, P, y, B, h2)
-
-
-@jax.jit
-def update_whitened_fn(scenario, xhat, P, innovation_w, B, h2):
-    """Jitted `make_update` on whitened innovations: (u, xhat_next, P_next, info)."""
-    return make_update(scenario, whitened=True)(xhat, P, innovation_w, B, h2)
 
 
 def make_cycle(actor: Callable[[env.Observation], Array], scenario: Scenario) -> Callable:
@@ -139,13 +126,6 @@ def make_cycle(actor: Callable[[env.Observation], Array], scenario: Scenario) ->
         return u, xhat_next, P_next, allocate(xhat_next, P_next, h2_next), info
 
     return cycle
-
-
-@functools.partial(jax.jit, static_argnames=("config",))
-def cycle_fn(params, obs_stats, scenario, xhat, P, y, B, h2, h2_next, *, config):
-    """Jitted update of this cycle then allocate of the next: (u, xhat_next, P_next, B_next)."""
-    cycle = make_cycle(_actor(params, obs_stats, config), scenario)
-    return cycle(xhat, P, y, B, h2, h2_next)[:4]
 
 
 _INFO_KEYS = ("throughput", "precision", "x_post", "P_post", "expected_cost")
