@@ -13,9 +13,10 @@ and importable (``main(argv)``). A script writes into its output directory (defa
 - ``<name>.json``: the PPO config, the grid, the budgets, wall times, the machine load, and
   the base scenario (`Scenario.to_dict()`);
 - ``sweep/<settings hash>/chunks/``: the sweep's finished chunks (a rerun with the same
-  settings resumes from them). The hash covers the DRL settings (PPO config, seeds,
-  training seed), which `run_sweep`'s own chunk fingerprint does not see, so a quick run
-  and a full run never share chunks.
+  settings resumes from them). The hash covers the grid, schemes, budgets and DRL
+  settings, so runs with other settings (quick vs full, another PPO config) keep their
+  chunks side by side instead of recomputing each other's (`run_sweep` recomputes a
+  chunk whose fingerprint does not match, in place).
 
 Budgets (`budget`): full mode is the paper's (3 seeds × 4e5 steps, 1000 evaluation
 episodes); ``--quick`` is a smoke run whose static shapes (PPO config, episodes, chunk
