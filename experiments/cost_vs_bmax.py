@@ -11,7 +11,9 @@ state_input_cost.py and throughput.py reuse this sweep's chunks when they are be
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 from experiments import common
@@ -33,6 +35,35 @@ FIGURE = common.CostFigure(
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     return common.run_cost_figure(FIGURE, argv)
+
+
+def run_derived_figure(
+    name: str,
+    description: str,
+    metrics: Sequence[str],
+    draw: Callable[[list[dict], Path, dict[str, Any]], None],
+    argv: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """A figure of other metrics of this sweep (state_input_cost, throughput): runs or
+    resumes SPEC's sweep — reading this figure's chunks when its directory is beside the
+    output — then `draw(rows, png_path, budget)`, prints the `metrics` table and writes
+    name.{csv,json}."""
+    started, load_start = time.perf_counter(), common.load_average()
+    args = common.parse_args(description, argv)
+    out = common.out_dir(args, name)
+    result = common.figure_sweep(args, out, SPEC, reuse_from=NAME)
+    shown = [r for r in result.rows if r["scheme"] in SPEC.schemes]
+    paths = common.output_paths(out, name)
+    b = common.budget(args.quick)
+    draw(shown, paths["png"], b)
+    reused = f" (reused {result.sweep_dir})" if result.reused else ""
+    print(f"{description}: mean per cycle over {b['episodes']} episodes{reused}")
+    print(common.metric_table(shown, "B_max", SPEC.schemes, tuple(metrics), x_label="B_max kHz",
+                              x_transform=FIGURE.x_transform))  # fmt: skip
+    config = {**common.sweep_config(result, SPEC), **common.run_info(args, started, load_start)}
+    common.write_outputs(paths, name, result.rows, config, SPEC.base_scenario())
+    print(f"wrote {out}/{name}.{{csv,png,json}} in {config['wall_seconds']:.1f} s")
+    return {"rows": result.rows, **paths}
 
 
 if __name__ == "__main__":

@@ -13,8 +13,8 @@ Writes state_input_cost.{csv,png,json} to DIR (runs/state_input_cost).
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import matplotlib.pyplot as plt
@@ -26,36 +26,24 @@ SPEC = cost_vs_bmax.SPEC  # the same sweep (its chunks are reused)
 DESCRIPTION = "State and input cost vs bandwidth budget"
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    started, load_start = time.perf_counter(), common.load_average()
-    args = common.parse_args(DESCRIPTION, argv)
-    out = common.out_dir(args, NAME)
-    spec = SPEC
-    result = common.figure_sweep(args, out, spec, reuse_from=cost_vs_bmax.NAME)
-    rows = result.rows
-    shown = [r for r in rows if r["scheme"] in spec.schemes]
-    paths = common.output_paths(out, NAME)
-    b = common.budget(args.quick)
+def draw(rows: list[dict], path: Path, b: dict[str, Any]) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    khz = cost_vs_bmax.FIGURE.x_transform
     for ax, metric, label in (
         (axes[0], "state_cost", "average state cost $x^T Q x$ per cycle"),
         (axes[1], "input_cost", "average input cost $u^T R u$ per cycle"),
     ):
-        common.draw_lines(ax, shown, "B_max", metric, x_transform=khz, err=None)
-        common.finish_axes(ax, cost_vs_bmax.FIGURE.xlabel, label, logy=True)  # fmt: skip
+        common.draw_lines(ax, rows, "B_max", metric, x_transform=cost_vs_bmax.FIGURE.x_transform,
+                          err=None)  # fmt: skip
+        common.finish_axes(ax, cost_vs_bmax.FIGURE.xlabel, label, logy=True)
     fig.suptitle(f"{DESCRIPTION} ({b['episodes']} episodes, DRL: {b['seeds']} seed(s) × "
                  f"{b['total_steps']:,} steps; no CI: total-cost CI in cost_vs_bmax)",
                  fontsize=10)  # fmt: skip
-    common.save(fig, paths["png"])
-    print(f"{DESCRIPTION}: mean per cycle over {b['episodes']} episodes"
-          f"{' (reused ' + str(result.sweep_dir) + ')' if result.reused else ''}")  # fmt: skip
-    print(common.metric_table(shown, "B_max", spec.schemes, ("state_cost", "input_cost"),
-                              x_label="B_max kHz", x_transform=khz))  # fmt: skip
-    config = {**common.sweep_config(result, spec), **common.run_info(args, started, load_start)}
-    common.write_outputs(paths, NAME, rows, config, spec.base_scenario())
-    print(f"wrote {out}/{NAME}.{{csv,png,json}} in {config['wall_seconds']:.1f} s")
-    return {"rows": rows, **paths}
+    common.save(fig, path)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    return cost_vs_bmax.run_derived_figure(NAME, DESCRIPTION, ("state_cost", "input_cost"),
+                                           draw, argv)  # fmt: skip
 
 
 if __name__ == "__main__":
