@@ -1,19 +1,27 @@
 """sc3jax: control-aware wireless bandwidth allocation for SC3 closed loops, in JAX.
 
-See README.md; the science is in the paper, every open detail in SPEC.md.
+The model is described in docs/model.md (cited as "model §N" throughout). Packages,
+each importing only from those before it: `loop` (scenario, channel, control, env,
+wrappers, reward) → `schemes` → `agents` → `evaluation` → `deploy` → `compat` → `cli`.
+`import sc3jax` loads the loop, the schemes and the evaluator, not the trainers
+(`from sc3jax import agents` does).
 """
 
-from sc3jax import allocation, channel, control, env
-from sc3jax.evaluate import evaluate
-from sc3jax.scenario import Scenario, make_scenario, paper_scenario
+from sc3jax import schemes
+from sc3jax.configure import configure_cpu
+from sc3jax.evaluation.evaluate import evaluate
+from sc3jax.loop import channel, control, env, wrappers
+from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario
 
 __all__ = [
     "Scenario",
-    "allocation",
     "channel",
+    "configure_cpu",
     "control",
     "env",
     "evaluate",
     "make_scenario",
     "paper_scenario",
+    "schemes",
+    "wrappers",
 ]

@@ -1,24 +1,34 @@
-"""Command line: `sc3jax evaluate ...` (and `sc3jax train ...`).
+"""Command line: `sc3jax evaluate`, `sc3jax train`, `sc3jax sweep`.
 
-Run `sc3jax <command> --help` for the options.
+Run `sc3jax <command> --help` for the options. Scheme, agent, preset, system and
+grid-axis choices come from the registries; every field of every agent's config
+is a flag (`--learning-rate`, `--policy-delay`, ...), checked against the agent
+that `--algo` picks. List options take commas, spaces or both
+(`--schemes equal,greedy full`).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-#: The non-learning schemes the evaluate command runs by default (SPEC §3).
-BASELINES = ("equal", "sensing", "communication", "greedy", "full")
+from sc3jax import agents
+from sc3jax.configure import configure_cpu
+from sc3jax.evaluation import sweep
+from sc3jax.loop.scenario import SYSTEMS
+from sc3jax.schemes import scheme_names
+
+#: Prefix of the argparse destinations of the generated agent-config flags.
+_FIELD_DEST = "field_"
 
 
 def _scenario(args: argparse.Namespace):
-    from sc3jax.scenario import Scenario, paper_scenario
+    from sc3jax.loop.scenario import Scenario, paper_scenario
 
     overrides: dict[str, Any] = {}
     if args.b_max is not None:
@@ -42,12 +52,18 @@ def _write_json(path: str, config: dict, scenario, results: list) -> None:
     Path(path).write_text(json.dumps(payload, indent=1))
 
 
+def _list(values: list[str] | None) -> list[str]:
+    """A list option's tokens, each split at commas: ["a,b", "c"] -> ["a", "b", "c"]."""
+    return [v.strip() for token in values or [] for v in token.split(",") if v.strip()]
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import jax
 
-    from sc3jax.allocation import get_scheme
-    from sc3jax.evaluate import evaluate, format_table
+    from sc3jax.evaluation import evaluate, format_table
+    from sc3jax.schemes import get_scheme
 
+    args.schemes = _list(args.schemes)
     for name in args.schemes:  # fail on unknown names before anything compiles
         get_scheme(name)
     scenario = _scenario(args)
@@ -93,7 +109,7 @@ def _write_metrics_csv(path: Path, metrics: dict) -> None:
                 writer.writerow([i, u + 1, *(float(arrays[k][i, u]) for k in names)])
 
 
-def _plot_learning_curve(path: Path, metrics: dict, baselines: list) -> None:
+def _plot_learning_curve(path: Path, metrics: dict, baselines: list, algo: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -104,7 +120,7 @@ def _plot_learning_curve(path: Path, metrics: dict, baselines: list) -> None:
     cost = np.asarray(metrics["cost"])
     fig, ax = plt.subplots(figsize=(6, 4))
     for i in range(cost.shape[0]):
-        ax.plot(steps[i], cost[i], lw=1.2, label=f"PPO seed {i} (training rollouts)")
+        ax.plot(steps[i], cost[i], lw=1.2, label=f"{algo} seed {i} (training rollouts)")
     for r in baselines:
         ax.axhline(r.cost_mean, ls="--", lw=0.9, color="gray")
         ax.text(steps.max(), r.cost_mean, f" {r.scheme}", va="center", fontsize=7)
@@ -118,75 +134,104 @@ def _plot_learning_curve(path: Path, metrics: dict, baselines: list) -> None:
     plt.close(fig)
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    import dataclasses
+def _agent_config(args: argparse.Namespace) -> Any:
+    """The config of agent `--algo`: its defaults, `--preset`, then every given field flag.
 
+    A flag that is no field of that agent's config is an error naming the flag."""
+    spec = agents.get_agent(args.algo)
+    fields = {f.name for f in dataclasses.fields(spec.config_type)}
+    given = {k[len(_FIELD_DEST):]: v for k, v in vars(args).items()
+             if k.startswith(_FIELD_DEST) and v is not None}  # fmt: skip
+    for name in given:
+        if name not in fields:
+            flag = "--" + name.replace("_", "-")
+            raise ValueError(f"{flag}: not a setting of agent {spec.name!r} (--algo); "
+                             f"its settings are {sorted(fields)}")  # fmt: skip
+    if "progress_every" in fields and "progress_every" not in given:
+        given["progress_every"] = 0 if getattr(args, "quiet", True) else 1
+    return agents.make_config(args.algo, args.preset, **given)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
     import jax
 
-    from sc3jax import checkpoint, ppo
-    from sc3jax.allocation import get_scheme
-    from sc3jax.evaluate import evaluate, evaluate_agent, format_table, pooled
+    from sc3jax.agents import checkpoint
+    from sc3jax.evaluation import evaluate, format_table, pooled
+    from sc3jax.schemes import get_scheme
 
+    args.baselines = _list(args.baselines)
     for name in args.baselines:
         get_scheme(name)
     if args.seeds < 1:
-        raise ValueError(f"seeds: must be >= 1, got {args.seeds}")
-    preset = ppo.PRESETS[args.preset]
-    config = ppo.PPOConfig(**{**preset, **{k: v for k, v in {
-        "total_steps": args.total_steps, "num_envs": args.num_envs, "num_steps": args.num_steps,
-        "minibatch_size": args.minibatch_size, "reward": args.reward,
-        "reward_scale": args.reward_scale, "normalize_obs": args.normalize_obs,
-        "network": args.network, "progress_every": 0 if args.quiet else 1,
-    }.items() if v is not None}})  # fmt: skip
+        raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
+    config = _agent_config(args)
     scenario = _scenario(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)
     start = time.perf_counter()
-    states, metrics = ppo.train_many(keys, scenario, config)
+    states, metrics = agents.train_many(keys, scenario, config)
     jax.block_until_ready(states)
     train_seconds = time.perf_counter() - start
-    print(f"trained {args.seeds} agent(s), {config.total_steps} steps each, in "
+    print(f"trained {args.seeds} {args.algo} agent(s), {config.total_steps} steps each, in "
           f"{train_seconds:.1f} s (compile included)")  # fmt: skip
     checkpoint.save(out / "checkpoint", states, config, scenario)
     metrics = jax.device_get(metrics)
     _write_metrics_csv(out / "metrics.csv", metrics)
 
     eval_key = jax.random.PRNGKey(args.eval_seed)
-    agents = [
-        evaluate_agent(scenario, checkpoint.seed_state(states, i), config, eval_key,
-                       episodes=args.episodes, name=f"drl_seed{i}")
+    seeds = [
+        evaluate(scenario, agents.as_scheme(agents.select_agent(states, i), config), eval_key,
+                 episodes=args.episodes, name=f"drl_seed{i}")
         for i in range(args.seeds)
     ]  # fmt: skip
     baselines = [evaluate(scenario, n, eval_key, episodes=args.episodes) for n in args.baselines]
-    results = [pooled("drl", agents), *agents, *baselines]
-    _plot_learning_curve(out / "learning_curve.png", metrics, baselines)
-    title = (f"B_max = {float(scenario.B_max) / 1e3:g} kHz, {args.episodes} evaluation episodes"
-             f" x {scenario.horizon} cycles (eval seed {args.eval_seed})")  # fmt: skip
+    results = [pooled("drl", seeds), *seeds, *baselines]
+    _plot_learning_curve(out / "learning_curve.png", metrics, baselines, args.algo)
+    title = (f"{args.algo} ({args.preset}), B_max = {float(scenario.B_max) / 1e3:g} kHz, "
+             f"{args.episodes} evaluation episodes x {scenario.horizon} cycles "
+             f"(eval seed {args.eval_seed})")  # fmt: skip
     print(format_table(results, title))
-    run_config = {"command": "train", "ppo": dataclasses.asdict(config), "preset": args.preset,
-                  "seeds": args.seeds, "seed": args.seed, "eval_seed": args.eval_seed,
-                  "episodes": args.episodes, "train_seconds": train_seconds,
-                  "scenario_file": args.scenario, "system": args.system,
-                  "scenario_seed": args.scenario_seed}  # fmt: skip
+    run_config = {"command": "train", "agent": args.algo,
+                  "agent_config": dataclasses.asdict(config), "preset": args.preset,
+                  "seeds": args.seeds, "seed": args.seed,
+                  "eval_seed": args.eval_seed, "episodes": args.episodes,
+                  "train_seconds": train_seconds, "scenario_file": args.scenario,
+                  "system": args.system, "scenario_seed": args.scenario_seed}  # fmt: skip
     _write_json(str(out / "evaluation.json"), run_config, scenario, results)
     print(f"wrote {out}/: checkpoint/, metrics.csv, learning_curve.png, evaluation.json")
     return 0
 
 
-def _parse_axis(text: str) -> tuple[str, tuple]:
-    """'B_max=20e3,50e3' -> ('B_max', (20000.0, 50000.0)); non-numbers stay strings."""
-    name, sep, values = text.partition("=")
-    if not sep or not values:
-        raise ValueError(f"grid: expected NAME=V1,V2,..., got {text!r}")
+def _parse_grid(tokens: list[str]) -> dict[str, tuple]:
+    """Grid axes from `--grid` tokens: NAME=V1,V2 starts an axis, a token without "=" adds
+    values to the axis before it ('B_max=20e3,50e3' and 'B_max=20e3 50e3' agree);
+    numbers become floats, other values stay strings."""
 
     def value(v: str) -> Any:
         try:
             return float(v)
         except ValueError:
-            return v.strip()
+            return v
 
-    return name.strip(), tuple(value(v) for v in values.split(","))
+    axes: dict[str, list] = {}
+    current = None
+    for token in tokens:
+        name, sep, values = token.partition("=")
+        if sep:
+            current = name.strip()
+            if not current:
+                raise ValueError(f"--grid: expected NAME=V1,V2,..., got {token!r}")
+            axes[current] = []
+        elif current is None:
+            raise ValueError(f"--grid: expected NAME=V1,V2,..., got {token!r}")
+        else:
+            values = token
+        axes[current] += [value(v) for v in _list([values])]
+    for name, values in axes.items():
+        if not values:
+            raise ValueError(f"--grid: axis {name!r} needs at least one value")
+    return {name: tuple(values) for name, values in axes.items()}
 
 
 def _load_grid_file(path: str) -> dict[str, Any]:
@@ -204,27 +249,22 @@ def _load_grid_file(path: str) -> dict[str, Any]:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from sc3jax import ppo, sweep
-
     spec: dict[str, Any] = _load_grid_file(args.grid_file) if args.grid_file else {"axes": {}}
     axes = {k: tuple(v if isinstance(v, list) else [v]) for k, v in spec["axes"].items()}
-    axes.update(dict(_parse_axis(a) for a in args.grid))
+    axes.update(_parse_grid([t for group in args.grid for t in group]))
     if not axes:
-        raise ValueError("grid: give at least one axis (--grid NAME=V1,V2 or --grid-file)")
-    for name in ("scenario_seed",):
-        if name in axes:
-            axes[name] = tuple(int(v) for v in axes[name])
+        raise ValueError("--grid: give at least one axis (--grid NAME=V1,V2 or --grid-file)")
+    if "scenario_seed" in axes:
+        axes["scenario_seed"] = tuple(int(v) for v in axes["scenario_seed"])
     overrides = {"B_max": args.b_max} if args.b_max is not None else {}
     grid = sweep.Grid(axes=axes, system=spec.get("system", args.system),
                       scenario_seed=int(spec.get("scenario_seed", args.scenario_seed)),
                       overrides={**spec.get("overrides", {}), **overrides},
                       base_file=args.scenario)  # fmt: skip
-    schemes = list(spec.get("schemes", args.schemes))
-    config = ppo.PPOConfig(**ppo.PRESETS[args.preset], total_steps=args.total_steps)
+    schemes = list(spec.get("schemes", _list(args.schemes)))
+    config = _agent_config(args) if "drl" in schemes else None
     drl = sweep.drl_runner(config, seeds=args.seeds, episodes=args.episodes,
-                           train_seed=args.seed) if "drl" in schemes else None  # fmt: skip
+                           train_seed=args.seed) if config else None  # fmt: skip
     start = time.perf_counter()
     rows = sweep.run_sweep(grid, schemes, args.out, seed=args.seed, episodes=args.episodes,
                            chunk_size=args.chunk_size, drl=drl)  # fmt: skip
@@ -233,8 +273,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     sweep.write_csv(rows, out / "results.csv")
     payload = {"config": {"command": "sweep", "grid": grid.to_dict(), "schemes": schemes,
                           "episodes": args.episodes, "seed": args.seed, "seconds": elapsed,
-                          "chunk_size": args.chunk_size,
-                          "ppo": dataclasses.asdict(config) if drl else None,
+                          "chunk_size": args.chunk_size, "agent": args.algo if drl else None,
+                          "agent_config": dataclasses.asdict(config) if drl else None,
                           "seeds": args.seeds if drl else None},
                "scenario": grid.scenario(grid.points()[0]).to_dict()}  # fmt: skip
     (out / "sweep.json").write_text(json.dumps(payload, indent=1))
@@ -243,85 +283,110 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
-    from sc3jax.scenario import SYSTEMS
-
     p.add_argument("--scenario", metavar="FILE", help="scenario JSON (default: paper default)")
     p.add_argument("--b-max", type=float, metavar="HZ", help="override the bandwidth budget")
-    p.add_argument(
-        "--system",
-        default="paper",
-        choices=SYSTEMS,
-        help="built-in system when no --scenario is given",
-    )
-    p.add_argument(
-        "--scenario-seed",
-        type=int,
-        default=0,
-        help="seed of the sensor positions and P1 of the built-in scenario",
-    )
+    p.add_argument("--system", default="paper", choices=SYSTEMS,
+                   help="built-in system when no --scenario is given (default: %(default)s)")
+    p.add_argument("--scenario-seed", type=int, default=0,
+                   help="seed of the sensor positions and P1 of the built-in scenario "
+                        "(default: %(default)s)")  # fmt: skip
+
+
+def _number_or_text(text: str) -> Any:
+    """A str-typed config field's value: a number if it parses as one (ent_coef="0.1")."""
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def _add_agent_args(p: argparse.ArgumentParser) -> None:
+    """--algo, --preset and one flag per field of every registered agent's config."""
+    presets = sorted({name for spec in agents.AGENTS.values() for name in spec.presets})
+    p.add_argument("--algo", default="ppo", choices=list(agents.AGENTS),
+                   help="the agent to train (default: %(default)s)")  # fmt: skip
+    p.add_argument("--preset", default=agents.ppo.DEFAULT_PRESET, choices=presets,
+                   help="named settings of the agent (ppo: paper = the paper's settings "
+                        "exactly, tuned = + expected-cost reward, reward scale 0.1, "
+                        "observation normalisation; sac/td3: sb3, tuned) "
+                        "(default: %(default)s)")  # fmt: skip
+    group = p.add_argument_group("agent settings (each applies to the agents named)")
+    owners: dict[str, list[tuple[str, Any]]] = {}
+    for spec in agents.AGENTS.values():
+        for field in dataclasses.fields(spec.config_type):
+            owners.setdefault(field.name, []).append((spec.name, field.default))
+    for name, entries in owners.items():
+        default = entries[0][1]
+        shown = ", ".join(f"{agent}: {value!r}" for agent, value in entries)
+        flag = "--" + name.replace("_", "-")
+        kwargs: dict[str, Any] = {"dest": _FIELD_DEST + name, "default": None,
+                                  "help": f"default {shown}"}  # fmt: skip
+        if isinstance(default, bool):
+            kwargs["action"] = argparse.BooleanOptionalAction
+        else:
+            kwargs["type"] = {int: int, float: float}.get(type(default), _number_or_text)
+            kwargs["metavar"] = type(default).__name__.upper()
+        group.add_argument(flag, **kwargs)
+
+
+def _add_list_arg(p: argparse.ArgumentParser, flag: str, default: list[str], help: str) -> None:
+    p.add_argument(flag, nargs="+", default=default, metavar="NAME",
+                   help=f"{help}; commas or spaces (default: {' '.join(default)})")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sc3jax", description=__doc__)
+    """The `sc3jax` argument parser (choices and agent flags from the registries)."""
+    parser = argparse.ArgumentParser(prog="sc3jax", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
+    schemes = list(scheme_names())
+
     ev = sub.add_parser("evaluate", help="evaluate allocation schemes on common random draws")
     _add_scenario_args(ev)
-    ev.add_argument("--schemes", nargs="+", default=list(BASELINES), metavar="NAME")
-    ev.add_argument("--episodes", type=int, default=1000)
-    ev.add_argument("--seed", type=int, default=0)
+    _add_list_arg(ev, "--schemes", schemes, f"registered schemes ({', '.join(schemes)})")
+    ev.add_argument("--episodes", type=int, default=1000, help="default: %(default)s")
+    ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: %(default)s)")
     ev.add_argument("--out", metavar="FILE.json", help="write results with config and scenario")
     ev.set_defaults(func=cmd_evaluate)
 
-    tr = sub.add_parser("train", help="train PPO agents, then evaluate them next to the baselines")
+    tr = sub.add_parser("train", help="train agents, then evaluate them next to the baselines")
     _add_scenario_args(tr)
-    tr.add_argument("--preset", default="paper", choices=("paper", "tuned"),
-                    help="paper: SPEC §4 exactly; tuned: + expected reward, reward scale 0.1, "
-                         "observation normalisation")  # fmt: skip
-    tr.add_argument("--total-steps", type=int, help="env steps per agent (default 4e5)")
-    tr.add_argument("--num-envs", type=int, help="parallel environments (default 1)")
-    tr.add_argument("--num-steps", type=int, help="steps per env per update (default 2048)")
-    tr.add_argument("--minibatch-size", type=int, help="default 256")
-    tr.add_argument("--seeds", type=int, default=1, help="agents trained at once (vmapped)")
-    tr.add_argument("--seed", type=int, default=0, help="training seed")
-    tr.add_argument("--reward", choices=("sampled", "expected"), help="training signal")
-    tr.add_argument("--reward-scale", type=float)
-    tr.add_argument("--normalize-obs", action=argparse.BooleanOptionalAction, default=None)
-    tr.add_argument("--network", choices=("three_path", "mlp"))
-    tr.add_argument("--episodes", type=int, default=1000, help="evaluation episodes")
-    tr.add_argument("--eval-seed", type=int, default=0)
-    tr.add_argument("--baselines", nargs="+", default=list(BASELINES), metavar="NAME")
+    tr.add_argument("--seeds", type=int, default=1,
+                    help="agents trained at once, vmapped (default: %(default)s)")  # fmt: skip
+    tr.add_argument("--seed", type=int, default=0, help="training seed (default: %(default)s)")
+    tr.add_argument("--episodes", type=int, default=1000,
+                    help="evaluation episodes (default: %(default)s)")  # fmt: skip
+    tr.add_argument("--eval-seed", type=int, default=0, help="default: %(default)s")
+    _add_list_arg(tr, "--baselines", schemes, "schemes evaluated beside the agents")
     tr.add_argument("--quiet", action="store_true", help="no progress lines")
-    tr.add_argument("--out", default="runs/train", metavar="DIR")
+    tr.add_argument("--out", default="runs/train", metavar="DIR", help="default: %(default)s")
+    _add_agent_args(tr)
     tr.set_defaults(func=cmd_train)
 
     sw = sub.add_parser("sweep", help="evaluate (and train) schemes over a scenario grid")
     _add_scenario_args(sw)
-    sw.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2",
-                    help="a grid axis (repeatable); names: " + ", ".join(
-                        ["B_max", "T", "p", "p_dbw", "sigma_w2", "rho", "g0", "Phi00",
-                         "system", "scenario_seed"]))  # fmt: skip
-    sw.add_argument(
-        "--grid-file",
-        metavar="FILE.toml",
-        help="TOML with an [axes] table (and optional schemes, system, overrides)",
-    )
-    sw.add_argument("--schemes", nargs="+", default=list(BASELINES), metavar="NAME",
-                    help="registered schemes and/or drl")  # fmt: skip
-    sw.add_argument("--episodes", type=int, default=1000)
-    sw.add_argument("--seed", type=int, default=0)
-    sw.add_argument("--chunk-size", type=int, default=8, help="grid points per compiled chunk")
-    sw.add_argument("--seeds", type=int, default=3, help="drl: agents per grid point")
-    sw.add_argument("--total-steps", type=int, default=400_000, help="drl: steps per agent")
-    sw.add_argument("--preset", default="tuned", choices=("paper", "tuned"))
-    sw.add_argument("--out", default="runs/sweep", metavar="DIR")
+    axes = [*sweep.AXES, *sweep.SCENARIO_AXES]
+    sw.add_argument("--grid", action="append", nargs="+", default=[], metavar="NAME=V1,V2",
+                    help="a grid axis (repeatable; values by commas or spaces); names: "
+                         + ", ".join(axes))  # fmt: skip
+    sw.add_argument("--grid-file", metavar="FILE.toml",
+                    help="TOML with an [axes] table (and optional schemes, system, overrides)")
+    _add_list_arg(sw, "--schemes", schemes, "registered schemes and/or drl")
+    sw.add_argument("--episodes", type=int, default=1000, help="default: %(default)s")
+    sw.add_argument("--seed", type=int, default=0, help="default: %(default)s")
+    sw.add_argument("--chunk-size", type=int, default=8,
+                    help="grid points per compiled chunk (default: %(default)s)")  # fmt: skip
+    sw.add_argument("--seeds", type=int, default=3,
+                    help="drl: agents per grid point (default: %(default)s)")  # fmt: skip
+    sw.add_argument("--out", default="runs/sweep", metavar="DIR", help="default: %(default)s")
+    _add_agent_args(sw)
     sw.set_defaults(func=cmd_sweep)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    # Before JAX starts (it is imported lazily): single-threaded Eigen is several times
-    # faster for the loop's tiny batched matrix products on CPU; a user's flag wins.
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    """Entry point of `sc3jax`; returns the exit status (2 for bad input)."""
+    configure_cpu()  # before JAX starts its CPU backend; a user's XLA_FLAGS win
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -1,10 +1,10 @@
 """A Gymnasium view of the pure JAX SC3 environment, for PyTorch / SB3 users.
 
 `SC3GymEnv(scenario)` is a ``gymnasium.Env`` with NumPy in and out over
-`env.reset` / `env.step` (both compiled once per instance):
+`env.reset` / `wrappers.step` (the allocation action map over `env.step_bandwidth`):
 
 - action: ``Box(-1, 1, (K,), float32)``, mapped to bandwidths by the paper's
-  eq. B_k (`env.action_to_bandwidth`);
+  eq. B_k (`wrappers.action_to_bandwidth`);
 - observation (``observation="flat"``, default): a float32 ``Box`` of shape
   (K + n + n(n+1)/2,), the groups of `env.Observation` concatenated in the order
   ``[channel (K) | xhat (n) | cov (n(n+1)/2)]`` (channel: equal-share SNR in
@@ -25,7 +25,7 @@ Typical use with PyTorch::
 
     import gymnasium as gym, torch
     from sc3jax import paper_scenario
-    from sc3jax.interop import SC3GymEnv
+    from sc3jax.compat.gym import SC3GymEnv
 
     env = SC3GymEnv(paper_scenario())
     obs, info = env.reset(seed=0)
@@ -53,8 +53,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sc3jax import env
-from sc3jax.scenario import Scenario
+from sc3jax.loop import env
+from sc3jax.loop.scenario import Scenario
+from sc3jax.loop.wrappers import step as allocation_step
 
 INFO_KEYS = ("state_cost", "input_cost", "throughput", "bandwidth", "expected_cost")
 OBSERVATIONS = ("flat", "dict")
@@ -75,7 +76,7 @@ def _reset(key: jax.Array, scenario: Scenario):
 @jax.jit
 def _step(key: jax.Array, state: env.EnvState, action: jax.Array, scenario: Scenario):
     key, k_step = jax.random.split(key)
-    state, obs, reward, _, info = env.step(k_step, state, action, scenario)
+    state, obs, reward, _, info = allocation_step(k_step, state, action, scenario)
     return key, state, obs, reward, info
 
 
@@ -163,14 +164,5 @@ class SC3GymEnv(gym.Env):
 
 
 if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point="sc3jax.interop:SC3GymEnv")
+    gym.register(ENV_ID, entry_point="sc3jax.compat.gym:SC3GymEnv")
 
-
-def __getattr__(name: str):
-    """`SC3BraxEnv` lives in `sc3jax.brax_env` and is imported on first use only: importing
-    brax pulls in mujoco and prints warnings."""
-    if name in ("SC3BraxEnv", "brax_scheme"):
-        from sc3jax import brax_env
-
-        return getattr(brax_env, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

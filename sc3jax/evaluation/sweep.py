@@ -27,10 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from sc3jax import ppo
-from sc3jax.allocation import get_scheme
-from sc3jax.evaluate import episode_metrics, summarize
-from sc3jax.scenario import Scenario, make_scenario, paper_scenario, stack
+from sc3jax import agents
+from sc3jax.evaluation.evaluate import episode_metrics, evaluate_stacked, summarize
+from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario, stack
+from sc3jax.schemes.registry import get_scheme
 
 Array = jax.Array
 
@@ -121,21 +121,6 @@ def shard_stack(scenarios: Sequence[Scenario], mesh: Mesh) -> Scenario:
     stacked = stack(list(scenarios))
     sharding = NamedSharding(mesh, PartitionSpec("grid"))
     return jax.device_put(stacked, sharding)
-
-
-def evaluate_stacked(
-    scenarios: Scenario, scheme: str, key: Array, episodes: int
-) -> dict[str, Array]:
-    """Summaries (SPEC §5 metrics) of one scheme on every stacked scenario; same draws."""
-    return _evaluate_stacked(scenarios, get_scheme(scheme), key, episodes)
-
-
-def _evaluate_stacked_impl(scenarios, scheme, key, episodes):
-    one = lambda s: summarize(episode_metrics(s, scheme, key, episodes))  # noqa: E731
-    return jax.vmap(one)(scenarios)
-
-
-_evaluate_stacked = jax.jit(_evaluate_stacked_impl, static_argnames=("scheme", "episodes"))
 
 
 def _rows(points: list[dict], scheme: str, summary: dict[str, np.ndarray], seeds: int) -> list:
@@ -253,10 +238,10 @@ def _pool_seeds(metrics: dict[str, Array], points: int, seeds: int) -> dict[str,
 
 @functools.partial(jax.jit, static_argnames=("config", "episodes", "points", "seeds"))
 def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, seeds):
-    states, curves = ppo.train_many(keys, scenarios, config)
+    states, curves = agents.train_many(keys, scenarios, config)
 
     def metrics_of(state, scn):
-        return episode_metrics(scn, ppo.agent_scheme(state, config), eval_key, episodes)
+        return episode_metrics(scn, agents.agent_scheme(state, config), eval_key, episodes)
 
     metrics = jax.vmap(metrics_of)(states, scenarios)
     per_seed = jax.vmap(summarize)(metrics)
@@ -265,17 +250,18 @@ def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, see
 
 
 def drl_runner(
-    config: ppo.PPOConfig,
+    config: Any,
     seeds: int = 3,
     episodes: int = 1000,
     train_seed: int = 0,
     name: str = "drl",
 ):
-    """The `drl` hook of `run_sweep`: trains `seeds` PPO agents per grid point (one
-    vmapped program over points × seeds), evaluates each with the deterministic actor on
-    the evaluation draws of the baselines, and returns rows `name` (per-episode costs
-    averaged over seeds, CI over episodes) and `<name>_seed<i>`. `config.action` picks
-    the agent type (e.g. name="scheduling" with action="scheduling")."""
+    """The `drl` hook of `run_sweep`: trains `seeds` agents of `config` (any registered
+    agent's config) per grid point (one vmapped program over points × seeds), evaluates
+    each with the deterministic actor on the evaluation draws of the baselines, and
+    returns rows `name` (per-episode costs averaged over seeds, CI over episodes) and
+    `<name>_seed<i>`. For PPO, `config.action` picks the action type (e.g.
+    name="scheduling" with action="scheduling")."""
 
     def run(points: list[dict], stacked: Scenario, key: Array) -> list[dict]:
         P = stacked.Phi.shape[0]
@@ -295,4 +281,6 @@ def drl_runner(
     # Part of run_sweep's chunk fingerprint: chunks of another agent config are not reused.
     run.settings = {"config": dataclasses.asdict(config), "seeds": seeds, "episodes": episodes,
                     "train_seed": train_seed, "name": name}  # fmt: skip
+    if not isinstance(config, agents.PPOConfig):  # PPO's fingerprint predates the agent tag
+        run.settings["agent"] = agents.spec_of(config).name
     return run

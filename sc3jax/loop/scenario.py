@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from sc3jax import channel, control
+from sc3jax.loop import channel, control
 
 SIGNAL_VARIANCE_MODES = ("innovation", "second_moment")
 

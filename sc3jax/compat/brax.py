@@ -1,13 +1,13 @@
 """The SC3 closed loop as a Brax environment (``brax.envs.base.Env``), for brax's trainers.
 
     from brax.training.agents.ppo import train as ppo
-    from sc3jax.brax_env import SC3BraxEnv
+    from sc3jax.compat.brax import SC3BraxEnv
 
     env = SC3BraxEnv(paper_scenario())
     make_policy, params, metrics = ppo.train(
         env, num_timesteps=..., episode_length=env.episode_length
     )
-    scheme = brax_scheme(make_policy(params, deterministic=True))   # -> sc3jax.evaluate.evaluate
+    scheme = brax_scheme(make_policy(params, deterministic=True))   # -> sc3jax.evaluate
 
 Requires ``brax`` (pinned ``brax==0.14.2``, extra ``sc3jax[interop]``); only this module imports it.
 
@@ -15,9 +15,11 @@ State (``brax.envs.base.State``):
 
 - ``pipeline_state``: the `sc3jax.env.EnvState` (x, x̂, P, |h|², t, counters);
 - ``obs``: float32 (K + n + n(n+1)/2,), the groups of `env.Observation` concatenated as
-  ``[channel | xhat | cov]`` (same layout as `sc3jax.interop.SC3GymEnv`, `split_obs` cuts it);
-- ``reward``: ``−c_t`` (``reward="sampled"``, the environment's reward) or ``−tr(M P_t)``
-  (``reward="expected"``, the lower-variance expected cost), times ``reward_scale``;
+  ``[channel | xhat | cov]`` (same layout as `sc3jax.compat.gym.SC3GymEnv`, `split_obs`
+  cuts it);
+- ``reward``: the training reward of every sc3jax trainer (`sc3jax.loop.reward`, model
+  §1.12): ``−c_t`` (``reward="sampled"``) or ``−(tr(SV) + tr(M P_t))``
+  (``reward="expected"``), times ``reward_scale``;
 - ``done``: 1.0 on early termination only. Truncation at the horizon is left to brax's
   ``EpisodeWrapper`` (every brax trainer adds it: pass ``episode_length=env.episode_length``,
   i.e. ``scenario.horizon``), which then sets ``info["truncation"]`` so that PPO can
@@ -54,12 +56,14 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from sc3jax import env as sc3env
-from sc3jax.allocation import Scheme
-from sc3jax.scenario import Scenario
+from sc3jax.loop import env as sc3env
+from sc3jax.loop.reward import REWARDS, make_training_reward
+from sc3jax.loop.scenario import Scenario
+from sc3jax.loop.wrappers import action_to_bandwidth
+from sc3jax.loop.wrappers import step as allocation_step
+from sc3jax.schemes.registry import Scheme
 
 Array = jax.Array
-REWARDS = ("sampled", "expected")
 METRICS = ("cost", "state_cost", "input_cost", "expected_cost", "throughput")
 _F32_MAX = float(jnp.finfo(jnp.float32).max)
 
@@ -68,7 +72,7 @@ _F32_MAX = float(jnp.finfo(jnp.float32).max)
 def grad_guard(x: Any) -> Any:
     """Identity whose backward pass replaces non-finite cotangents by 0.
 
-    `sc3jax.env.step`'s gradient w.r.t. the bandwidth is NaN where a sensor's bandwidth is
+    The step's gradient w.r.t. the bandwidth is NaN where a sensor's bandwidth is
     positive but below its rate onset (0·∞ in the FBL-rate / √π chain); guarding the action
     and the incoming state of every step keeps one such cycle from poisoning a whole
     back-propagated trajectory (brax APG): that cycle just contributes no gradient."""
@@ -164,9 +168,11 @@ class SC3BraxEnv(Env):
         es_in, action = state.pipeline_state, action
         if self.safe_grad:
             es_in, action = grad_guard((es_in, action))
-        es, obs, _, _, info = sc3env.step(k_step, es_in, action, self.scenario)
-        reward = info["cost"] if self.reward == "sampled" else info["expected_cost"]
-        reward = (-self.reward_scale * reward).astype(jnp.float32)
+        es, obs, reward, _, info = allocation_step(k_step, es_in, action, self.scenario)
+        reward, _ = make_training_reward(self.reward, self.reward_scale, self.scenario)(
+            reward, info
+        )
+        reward = reward.astype(jnp.float32)
         reward = jnp.nan_to_num(reward, nan=-_F32_MAX, posinf=_F32_MAX, neginf=-_F32_MAX)
         fresh_es, fresh_obs = self._fresh(k_fresh)
         metrics = {
@@ -202,6 +208,6 @@ def brax_scheme(policy: Callable[[Array, Array], tuple[Array, Any]]) -> Scheme:
     def scheme(k: Array, state: sc3env.EnvState, scenario: Scenario) -> Array:
         obs = flat_obs(sc3env.observe(state, scenario))
         action, _ = policy(obs, k)
-        return sc3env.action_to_bandwidth(action.astype(state.h2.dtype), scenario.B_max)
+        return action_to_bandwidth(action.astype(state.h2.dtype), scenario.B_max)
 
     return scheme

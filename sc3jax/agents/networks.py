@@ -1,4 +1,4 @@
-"""Actor-critic networks of the PPO agent (SPEC §4; paper §IV-A, Fig. 3).
+"""The networks of every agent (model §4, §6; paper §IV-A, Fig. 3).
 
 Two architectures, picked by `PPOConfig.network`:
 
@@ -20,6 +20,10 @@ For a scheduling agent (`PPOConfig.action="scheduling"`) the actor head's K outp
 are read as Bernoulli logits (one per sensor: transmit or not) and ``log_std`` is
 unused; the networks are the same.
 
+The paper's three-path feature extractor exists once (`three_path_features`): the PPO
+network calls it in its own scope (parameter names path_*, merge, residual), the
+off-policy actor and critics through the `Trunk` module (trunk/path_*, ...).
+
 Parameters are the Flax variables pytree ``{"params": {...}}`` returned by
 `init_params`; `apply` maps (params, observation) to (mean, log_std, value).
 Leading batch axes of the observation are kept (mean (..., K), value (...)).
@@ -35,7 +39,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sc3jax.env import Observation
+from sc3jax.loop.env import Observation
 
 Array = jax.Array
 Params = Any
@@ -47,7 +51,7 @@ POLICY_GAIN = 0.01
 VALUE_GAIN = 1.0
 
 
-def _dense(features: int, gain: float, name: str | None = None) -> nn.Dense:
+def dense(features: int, gain: float, name: str | None = None) -> nn.Dense:
     """Dense layer with orthogonal(gain) kernel and zero bias (SB3 `ortho_init`)."""
     return nn.Dense(
         features,
@@ -57,7 +61,7 @@ def _dense(features: int, gain: float, name: str | None = None) -> nn.Dense:
     )
 
 
-class _Head(nn.Module):
+class MLPHead(nn.Module):
     """Dense(h)-tanh-…-Dense(h)-tanh-Dense(out) with SB3 gains."""
 
     hidden: Sequence[int]
@@ -67,23 +71,45 @@ class _Head(nn.Module):
     @nn.compact
     def __call__(self, x: Array) -> Array:
         for i, h in enumerate(self.hidden):
-            x = jnp.tanh(_dense(h, HIDDEN_GAIN, name=f"hidden_{i}")(x))
-        return _dense(self.out, self.out_gain, name="out")(x)
+            x = jnp.tanh(dense(h, HIDDEN_GAIN, name=f"hidden_{i}")(x))
+        return dense(self.out, self.out_gain, name="out")(x)
 
 
 class ResidualBlock(nn.Module):
-    """y = tanh(x + Dense(h)(tanh(Dense(h)(x)))) (paper Fig. 3, SPEC §4)."""
+    """y = tanh(x + Dense(h)(tanh(Dense(h)(x)))) (paper Fig. 3, model §4)."""
 
     features: int = HIDDEN
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        y = jnp.tanh(_dense(self.features, HIDDEN_GAIN, name="dense_0")(x))
-        return jnp.tanh(x + _dense(self.features, HIDDEN_GAIN, name="dense_1")(y))
+        y = jnp.tanh(dense(self.features, HIDDEN_GAIN, name="dense_0")(x))
+        return jnp.tanh(x + dense(self.features, HIDDEN_GAIN, name="dense_1")(y))
+
+
+def three_path_features(obs: Observation, hidden: int) -> Array:
+    """The paper's three-path feature extractor (Fig. 3, model §4): per-group Dense(h)+tanh,
+    merge Dense(h)+tanh, residual block. Call it inside a compact `__call__`: its layers
+    (path_channel, path_xhat, path_cov, merge, residual) belong to the caller's scope."""
+    paths = [
+        jnp.tanh(dense(hidden, HIDDEN_GAIN, name=f"path_{name}")(x))
+        for name, x in zip(Observation._fields, obs, strict=True)
+    ]
+    x = jnp.tanh(dense(hidden, HIDDEN_GAIN, name="merge")(jnp.concatenate(paths, axis=-1)))
+    return ResidualBlock(hidden, name="residual")(x)
+
+
+class Trunk(nn.Module):
+    """`three_path_features` as a module of its own (one per off-policy network)."""
+
+    hidden: int = HIDDEN
+
+    @nn.compact
+    def __call__(self, obs: Observation) -> Array:
+        return three_path_features(obs, self.hidden)
 
 
 class ThreePathActorCritic(nn.Module):
-    """The paper's three-path feature extractor with shared trunk (SPEC §4)."""
+    """The paper's three-path feature extractor with shared trunk (model §4)."""
 
     action_dim: int
     hidden: int = HIDDEN
@@ -91,14 +117,9 @@ class ThreePathActorCritic(nn.Module):
     @nn.compact
     def __call__(self, obs: Observation) -> tuple[Array, Array, Array]:
         h = self.hidden
-        paths = [
-            jnp.tanh(_dense(h, HIDDEN_GAIN, name=f"path_{name}")(x))
-            for name, x in zip(Observation._fields, obs, strict=True)
-        ]
-        x = jnp.tanh(_dense(h, HIDDEN_GAIN, name="merge")(jnp.concatenate(paths, axis=-1)))
-        x = ResidualBlock(h, name="residual")(x)
-        mean = _Head((h, h), self.action_dim, POLICY_GAIN, name="actor")(x)
-        value = _Head((h, h), 1, VALUE_GAIN, name="critic")(x)[..., 0]
+        x = three_path_features(obs, h)
+        mean = MLPHead((h, h), self.action_dim, POLICY_GAIN, name="actor")(x)
+        value = MLPHead((h, h), 1, VALUE_GAIN, name="critic")(x)[..., 0]
         log_std = self.param("log_std", nn.initializers.zeros, (self.action_dim,))
         return mean, log_std, value
 
@@ -113,8 +134,8 @@ class MLPActorCritic(nn.Module):
     def __call__(self, obs: Observation) -> tuple[Array, Array, Array]:
         x = jnp.concatenate(list(obs), axis=-1)
         h = self.hidden
-        mean = _Head((h, h), self.action_dim, POLICY_GAIN, name="actor")(x)
-        value = _Head((h, h), 1, VALUE_GAIN, name="critic")(x)[..., 0]
+        mean = MLPHead((h, h), self.action_dim, POLICY_GAIN, name="actor")(x)
+        value = MLPHead((h, h), 1, VALUE_GAIN, name="critic")(x)[..., 0]
         log_std = self.param("log_std", nn.initializers.zeros, (self.action_dim,))
         return mean, log_std, value
 
@@ -148,4 +169,5 @@ def apply(
 
 
 def num_params(params: Params) -> int:
+    """Number of scalar parameters in a pytree."""
     return sum(int(x.size) for x in jax.tree.leaves(params))

@@ -1,4 +1,4 @@
-"""Evaluation of allocation schemes with common random numbers (SPEC §1, §5).
+"""Evaluation of allocation schemes with common random numbers (model §1.10, §1.13, §7).
 
 Every episode runs the full horizon (no early termination); an episode counts
 as *diverged* if the early-termination rule (c_t > cost_threshold for
@@ -7,6 +7,11 @@ derived from the evaluation key alone, so every scheme evaluated with the same
 key sees the same initial states, channel draws and noises. Per-cycle costs
 that are not finite (float32 overflow in a runaway loop) are counted in
 `nonfinite` and never averaged in.
+
+One compiled evaluation serves every scheme: a registered name, a `Scheme`
+function, or a `BoundScheme` (a trained agent from `sc3jax.agents.as_scheme`,
+whose parameters are traced arguments, so agents of one config share one
+compilation). This module imports no agent.
 """
 
 from __future__ import annotations
@@ -19,9 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sc3jax import env, ppo
-from sc3jax.allocation import Scheme, get_scheme
-from sc3jax.scenario import Scenario
+from sc3jax.loop import env
+from sc3jax.loop.scenario import Scenario
+from sc3jax.schemes.registry import BoundScheme, Scheme, bind
 
 Array = jax.Array
 
@@ -37,13 +42,19 @@ RESULT_KEYS = (
 )
 
 
+#: Salt folded into each cycle's key to make the key a scheme may use: a fixed constant,
+#: so a stochastic scheme's draws are independent of the environment's noise and the
+#: same for every scheme evaluated on the same key (model §1.13).
+SCHEME_KEY_SALT = 0x5C3
+
+
 def _scheme_key(step_key: Array) -> Array:
     """The key a scheme may use in a cycle, independent of the environment's noise."""
-    return jax.random.fold_in(step_key, 0x5C3)
+    return jax.random.fold_in(step_key, SCHEME_KEY_SALT)
 
 
 def rollout(key: Array, scenario: Scenario, scheme: Scheme) -> dict[str, Array]:
-    """One full-horizon episode; per-episode means of the SPEC §1 metrics.
+    """One full-horizon episode; per-episode means of the model §1.8 metrics.
 
     Returns per-cycle means over the episode of cost, state_cost, input_cost,
     throughput (total bits per cycle, Σ_k D_k), bandwidth_share (K,) = B_k/B_max,
@@ -114,13 +125,27 @@ class EvalResult:
         return d
 
 
-@functools.partial(jax.jit, static_argnames=("scheme", "episodes"))
-def _evaluate_jit(scenario: Scenario, scheme: Scheme, key: Array, episodes: int):
-    metrics = episode_metrics(scenario, scheme, key, episodes)
+def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
+    metrics = episode_metrics(scenario, bound.scheme, key, episodes)
     return summarize(metrics), metrics["cost"]
 
 
-def _check_episodes(episodes: int) -> None:
+def _summary(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
+    return summarize(episode_metrics(scenario, bound.scheme, key, episodes))
+
+
+@functools.partial(jax.jit, static_argnames=("episodes", "stacked"))
+def _evaluate_jit(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
+                  stacked: bool):  # fmt: skip
+    """The one compiled evaluation: (summary, per-episode costs) of one scenario, or, when
+    `stacked`, the summaries on every scenario of a leading axis (same draws at each)."""
+    if stacked:
+        return jax.vmap(_summary, in_axes=(0, None, None, None))(scenario, bound, key, episodes)
+    return _summary_and_costs(scenario, bound, key, episodes)
+
+
+def check_episodes(episodes: int) -> None:
+    """`episodes` must be an int >= 2 (a CI needs two); raises a `ValueError` naming it."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 2:
         raise ValueError(f"episodes: must be an integer >= 2, got {episodes!r}")
 
@@ -144,37 +169,38 @@ def _result(name: str, summary: dict, episode_cost: Array, episodes: int) -> Eva
 
 
 def evaluate(
-    scenario: Scenario, scheme: str | Scheme, key: Array, episodes: int = 1000, name: str = ""
-) -> EvalResult:
-    """Evaluate one scheme (a registered name or a `Scheme` function) over `episodes`
-    full-horizon episodes; same `key` → same random draws for every scheme."""
-    _check_episodes(episodes)
-    fn = get_scheme(scheme) if isinstance(scheme, str) else scheme
-    summary, episode_cost = _evaluate_jit(scenario, fn, key, episodes)
-    label = name or (scheme if isinstance(scheme, str) else getattr(fn, "__name__", "scheme"))
-    return _result(label, summary, episode_cost, episodes)
-
-
-@functools.partial(jax.jit, static_argnames=("config", "episodes"))
-def _evaluate_agent_jit(scenario, state, config, key, episodes):
-    scheme = ppo.agent_scheme(state, config)
-    metrics = episode_metrics(scenario, scheme, key, episodes)
-    return summarize(metrics), metrics["cost"]
-
-
-def evaluate_agent(
     scenario: Scenario,
-    state: ppo.TrainState,
-    config: ppo.PPOConfig,
+    scheme: str | Scheme | BoundScheme,
     key: Array,
     episodes: int = 1000,
-    name: str = "drl",
+    name: str = "",
 ) -> EvalResult:
-    """Evaluate a trained PPO agent as scheme `drl` (deterministic mean action, SPEC §3);
-    the parameters are an argument, so agents of one config share one compilation."""
-    _check_episodes(episodes)
-    summary, episode_cost = _evaluate_agent_jit(scenario, state, config, key, episodes)
-    return _result(name, summary, episode_cost, episodes)
+    """Evaluate one scheme over `episodes` full-horizon episodes on common random numbers.
+
+    Args:
+      scenario: an unbatched scenario.
+      scheme: a registered name, a `Scheme` function, or a `BoundScheme` (e.g. a trained
+        agent, `sc3jax.agents.as_scheme(state, config)`).
+      key: evaluation key; the same key gives every scheme the same random draws.
+      episodes: number of episodes (>= 2).
+      name: label of the result (default: the scheme's name).
+
+    Returns:
+      An `EvalResult` (means over finite episodes, 95% CI, diverged fraction, ...).
+    """
+    check_episodes(episodes)
+    bound = bind(scheme, name)
+    summary, episode_cost = _evaluate_jit(scenario, bound, key, episodes, False)
+    return _result(bound.name, summary, episode_cost, episodes)
+
+
+def evaluate_stacked(
+    scenarios: Scenario, scheme: str | Scheme | BoundScheme, key: Array, episodes: int
+) -> dict[str, Array]:
+    """Summaries (model §7) of one scheme on every scenario of a stack (leading axis),
+    each on the same draws; the same compiled evaluation as `evaluate`, vmapped."""
+    check_episodes(episodes)
+    return _evaluate_jit(scenarios, bind(scheme), key, episodes, True)
 
 
 def pooled(name: str, results: list[EvalResult]) -> EvalResult:

@@ -1,15 +1,16 @@
-"""The SC3 closed loop as a pure, jittable environment (SPEC §1; paper §II, §III-B).
+"""The SC3 closed loop as a pure, jittable environment (model §1; paper §II, §III-B).
 
     state, obs = reset(key, scenario)
-    state, obs, reward, done, info = step(key, state, action, scenario)
+    state, obs, reward, done, info = step_bandwidth(key, state, B, scenario)
 
-`step` maps the agent's action to bandwidths (paper eq. B_k) and calls
-`step_bandwidth`, which any allocation rule can drive directly. Neither
-auto-resets: trainers do (`step_autoreset`), the evaluator runs the full
-horizon and reads the sticky `diverged` flag instead.
+`step_bandwidth` is the one step of the loop: it takes bandwidths B (K,) in Hz,
+so that every allocation rule can drive it. An agent's action map (allocation,
+scheduling) and auto-reset are wrappers around it (`sc3jax.loop.wrappers`);
+the evaluator runs the full horizon and reads the sticky `diverged` flag instead
+of resetting (model §1.10).
 
-Randomness: one key per call. Within a step the key is split the same way
-whatever the allocation, so two schemes fed the same keys see the same
+Randomness (model §1.13): one key per call. Within a step the key is split the
+same way whatever the allocation, so two schemes fed the same keys see the same
 initial states, channels and noises (common random numbers).
 """
 
@@ -21,8 +22,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from sc3jax import channel, control
-from sc3jax.scenario import Scenario
+from sc3jax.loop import channel, control
+from sc3jax.loop.scenario import Scenario
 
 Array = jax.Array
 
@@ -40,11 +41,18 @@ class EnvState:
     diverged: Array  # () bool: the early-termination rule was met at some point
 
 
-class Observation(NamedTuple):
-    """o_t = {h, x̂, P} as the three groups of the three-path network (paper eq. observation).
+#: The channel group is the equal-share SNR in dB divided by this, so that a typical
+#: 20 dB link reads ≈ 1 (model §1.11).
+CHANNEL_DB_SCALE = 20.0
+#: Floor of the equal-share SNR (linear, = −100 dB): a deep fade stays finite in dB.
+SNR_FLOOR = 1e-10
 
-    channel: SNR at an equal share B_max/K in dB, divided by 20 (≈1 at 20 dB),
-        floored at −100 dB;
+
+class Observation(NamedTuple):
+    """o_t = {h, x̂, P} as the three groups of the three-path network (model §1.11).
+
+    channel: SNR at an equal share B_max/K in dB, divided by `CHANNEL_DB_SCALE`
+        (≈1 at 20 dB), floored at `SNR_FLOOR` (−100 dB);
     xhat: x̂_{t|t-1} as it is;
     cov: upper triangle (row-major, with the diagonal) of P_{t|t-1}, log-scaled
         elementwise as sign(P) log(1 + |P|).
@@ -61,39 +69,40 @@ def cov_sqrt(A: Array) -> Array:
     return U * jnp.sqrt(jnp.maximum(w, 0.0))[None, :]
 
 
-def action_to_bandwidth(action: Array, B_max: Array) -> Array:
-    """B_k = (a_k + 1) / Σ_i (a_i + 1) · B_max, a clipped to [−1, 1]; equal split if Σ = 0
-    (paper eq. B_k, SPEC §1.2)."""
-    w = jnp.clip(action, -1.0, 1.0) + 1.0
-    total = jnp.sum(w, axis=-1, keepdims=True)
-    K = action.shape[-1]
-    share = jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), 1.0 / K)
-    return share * B_max
-
-
 def signal_variance(xhat: Array, P: Array, scenario: Scenario) -> Array:
-    """σ_y,k² of the coded reading (SPEC §1.4, `scenario.signal_variance`)."""
+    """σ_y,k² of the coded reading (model §1.4, `scenario.signal_variance`)."""
     C = scenario.C
     second = P + jnp.outer(xhat, xhat) if scenario.signal_variance == "second_moment" else P
     return jnp.einsum("kn,nm,km->k", C, second, C) + scenario.sigma_w2
 
 
 def observe(state: EnvState, scenario: Scenario) -> Observation:
+    """The hub's observation o_t of `state` (model §1.11); leading axes are not supported."""
     K = scenario.num_sensors
     snr_equal = state.h2 * scenario.p * K / (scenario.B_max * scenario.N0)
-    snr_db = 10 * jnp.log10(jnp.maximum(snr_equal, 1e-10))
+    snr_db = 10 * jnp.log10(jnp.maximum(snr_equal, SNR_FLOOR))
     iu = jnp.triu_indices(scenario.num_states)
     Pu = state.P[iu]
-    return Observation(snr_db / 20.0, state.xhat, jnp.sign(Pu) * jnp.log1p(jnp.abs(Pu)))
+    channel_group = snr_db / CHANNEL_DB_SCALE
+    return Observation(channel_group, state.xhat, jnp.sign(Pu) * jnp.log1p(jnp.abs(Pu)))
 
 
 def observation_sizes(scenario: Scenario) -> tuple[int, int, int]:
+    """Sizes (K, n, n(n+1)/2) of the observation groups (channel, xhat, cov)."""
     n = scenario.num_states
     return scenario.num_sensors, n, n * (n + 1) // 2
 
 
 def reset(key: Array, scenario: Scenario) -> tuple[EnvState, Observation]:
-    """x_1 ~ N(0, P1), x̂ = 0, P = P1, a fresh channel draw (SPEC §1)."""
+    """Start an episode: x_1 ~ N(0, P1), x̂ = 0, P = P1, a fresh channel draw (model §1.10).
+
+    Args:
+      key: PRNG key of the episode start.
+      scenario: the loop's fixed quantities.
+
+    Returns:
+      (state, obs): the first `EnvState` and its observation.
+    """
     k_x, k_h = jax.random.split(key)
     n = scenario.num_states
     x = cov_sqrt(scenario.P1) @ jax.random.normal(k_x, (n,), scenario.P1.dtype)
@@ -110,7 +119,7 @@ def reset(key: Array, scenario: Scenario) -> tuple[EnvState, Observation]:
 
 
 def link_precision(B: Array, state: EnvState, scenario: Scenario) -> tuple[Array, Array]:
-    """Throughput D_k (bits) and total-noise precision π_k for bandwidths B (SPEC §1.3–1.4)."""
+    """Throughput D_k (bits) and total-noise precision π_k for bandwidths B (model §1.3–1.4)."""
     s = scenario
     D = channel.throughput_bits(channel.fbl_rate(B, state.h2, s.p, s.N0, s.T, s.eps), s.T)
     lam = channel.distortion_precision(D, s.rho, signal_variance(state.xhat, state.P, s))
@@ -128,12 +137,24 @@ def posterior_cov(B: Array, state: EnvState, scenario: Scenario) -> Array:
 def step_bandwidth(
     key: Array, state: EnvState, B: Array, scenario: Scenario
 ) -> tuple[EnvState, Observation, Array, Array, dict[str, Any]]:
-    """One control cycle (SPEC §1 steps 3–9) with the bandwidths B (K,) given.
+    """One control cycle (model §1.3–1.9) with the bandwidths B (K,) given.
 
     The reading of sensor k reaches the filter as a whitened innovation
     √π_k (c_k^T (x − x̂) + w_k + n_k) = √π_k c_k^T (x − x̂) + z_k, z_k ~ N(0, 1),
     which is exact in distribution and finite even when π_k = 0 (then the
     Kalman gain of that sensor is exactly zero).
+
+    Args:
+      key: this cycle's key (split into measurement, process-noise and channel keys).
+      state: the loop before the cycle (prior x̂_{t|t-1}, P_{t|t-1}, channel h2).
+      B: bandwidths (K,) in Hz; any allocation rule's output.
+      scenario: the loop's fixed quantities.
+
+    Returns:
+      (next_state, next_obs, reward, done, info): reward = −c_t (model §1.8), done =
+      terminated | truncated (model §1.10); info holds cost, state_cost, input_cost,
+      throughput (K,) bits, bandwidth (K,), expected_cost tr(M P_t) (model §1.12),
+      terminated and truncated.
     """
     s = scenario
     k_meas, k_proc, k_chan = jax.random.split(key, 3)
@@ -174,41 +195,3 @@ def step_bandwidth(
         "truncated": truncated,
     }
     return new_state, observe(new_state, s), -cost, terminated | truncated, info
-
-
-def step(
-    key: Array, state: EnvState, action: Array, scenario: Scenario
-) -> tuple[EnvState, Observation, Array, Array, dict[str, Any]]:
-    """One cycle driven by the agent's raw action a ∈ R^K (clipped to [−1, 1])."""
-    return step_bandwidth(key, state, action_to_bandwidth(action, scenario.B_max), scenario)
-
-
-def step_bandwidth_autoreset(
-    key: Array, state: EnvState, B: Array, scenario: Scenario
-) -> tuple[EnvState, Observation, Array, Array, dict[str, Any]]:
-    """`step_bandwidth`, then a fresh `reset` where the episode ended (for trainers).
-
-    The returned obs/state are the next episode's first ones where done; the
-    pre-reset observation is in info["final_obs"] (needed to bootstrap the
-    value at truncation).
-    """
-    k_step, k_reset = jax.random.split(key)
-    next_state, obs, reward, done, info = step_bandwidth(k_step, state, B, scenario)
-    reset_state, reset_obs = reset(k_reset, scenario)
-    pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
-    info = {**info, "final_obs": obs}
-    return (
-        jax.tree.map(pick, reset_state, next_state),
-        jax.tree.map(pick, reset_obs, obs),
-        reward,
-        done,
-        info,
-    )
-
-
-def step_autoreset(
-    key: Array, state: EnvState, action: Array, scenario: Scenario
-) -> tuple[EnvState, Observation, Array, Array, dict[str, Any]]:
-    """`step` with auto-reset (see `step_bandwidth_autoreset`)."""
-    B = action_to_bandwidth(action, scenario.B_max)
-    return step_bandwidth_autoreset(key, state, B, scenario)

@@ -1,11 +1,12 @@
-"""Online deployment at the hub: the trained actor plus the digital twin (paper §III-E).
+"""Online deployment at the hub: a trained actor plus the digital twin (paper §III-E),
+for every registered agent (model §1.5–1.9, §3.6).
 
 Per control cycle t the hub (EIH)
 
 1. estimates the channel |h_{k,t}|² (pilots) and calls ``B = alloc.allocate(h2)``:
    the actor's deterministic action on o_t = {h, x̂_{t|t-1}, P_{t|t-1}}
    (`env.observe` scaling, observation normalisation included) mapped to
-   bandwidths by the paper's eq. B_k (`env.action_to_bandwidth`);
+   bandwidths by the agent's action map (eq. B_k, or the schedule's equal split);
 2. sends B to the sensors, receives their readings ỹ (K,) and calls
    ``u = alloc.update(y, B, h2)``: the Kalman update with the total-noise
    precisions π_k that B and h2 imply (`env.link_precision`), the LQR input
@@ -45,8 +46,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sc3jax import checkpoint, control, env, ppo
-from sc3jax.scenario import Scenario
+from sc3jax import agents
+from sc3jax.agents import checkpoint
+from sc3jax.loop import control, env
+from sc3jax.loop.scenario import Scenario
+from sc3jax.loop.wrappers import action_to_bandwidth
 
 Array = jax.Array
 
@@ -58,13 +62,15 @@ def _twin_state(xhat: Array, P: Array, h2: Array) -> env.EnvState:
 
 
 def make_allocate(
-    actor: Callable[[env.Observation], Array], scenario: Scenario
+    actor: Callable[[env.Observation], Array],
+    scenario: Scenario,
+    action_map: Callable[[Array, Array], Array] = action_to_bandwidth,
 ) -> Callable[[Array, Array, Array], Array]:
-    """Pure ``allocate(xhat, P, h2) -> B`` (K,), the `drl` scheme on the twin's prior."""
+    """Pure ``allocate(xhat, P, h2) -> B`` (K,): the actor's scheme on the twin's prior."""
 
     def allocate(xhat: Array, P: Array, h2: Array) -> Array:
         obs = env.observe(_twin_state(xhat, P, h2), scenario)
-        return env.action_to_bandwidth(actor(obs), scenario.B_max)
+        return action_map(actor(obs), scenario.B_max)
 
     return allocate
 
@@ -106,20 +112,20 @@ def make_update(scenario: Scenario, whitened: bool = False) -> Callable:
     return update
 
 
-def _actor(params: Any, obs_stats: Any, config: ppo.PPOConfig) -> Callable:
-    return lambda obs: ppo.policy_action(params, obs, config, obs_stats)
-
-
 @jax.jit
 def update_fn(scenario, xhat, P, y, B, h2):
     """Jitted `make_update` on readings ỹ: (u, xhat_next, P_next, info)."""
     return make_update(scenario)(xhat, P, y, B, h2)
 
 
-def make_cycle(actor: Callable[[env.Observation], Array], scenario: Scenario) -> Callable:
+def make_cycle(
+    actor: Callable[[env.Observation], Array],
+    scenario: Scenario,
+    action_map: Callable[[Array, Array], Array] = action_to_bandwidth,
+) -> Callable:
     """Pure ``cycle(xhat, P, y, B, h2, h2_next) -> (u, xhat_next, P_next, B_next, info)``:
     `make_update` of this cycle, then `make_allocate` of the next on the new prior."""
-    update, allocate = make_update(scenario), make_allocate(actor, scenario)
+    update, allocate = make_update(scenario), make_allocate(actor, scenario, action_map)
 
     def cycle(xhat: Array, P: Array, y: Array, B: Array, h2: Array, h2_next: Array):
         u, xhat_next, P_next, info = update(xhat, P, y, B, h2)
@@ -156,9 +162,8 @@ def _unpack_info(flat: np.ndarray, num_sensors: int, num_states: int) -> dict[st
 class OnlineAllocator:
     """The hub's online loop: actor + digital twin (paper §III-E); see the module docstring.
 
-    ``OnlineAllocator(state_or_params, config, scenario, obs_stats=None)`` with a
-    single-agent `ppo.TrainState` (its obs statistics are used) or bare actor
-    params (then pass `obs_stats` if ``config.normalize_obs``); or
+    ``OnlineAllocator(state, config, scenario)`` with a single agent's train state of any
+    registered agent (PPO, SAC, TD3; its observation statistics included), or
     ``OnlineAllocator.from_checkpoint(path, seed_index=0)``.
 
     The twin starts at the reset prior x̂ = 0, P = P1 (`reset`, or
@@ -166,25 +171,18 @@ class OnlineAllocator:
     NumPy arrays in the scenario's dtype.
     """
 
-    def __init__(
-        self, state_or_params: Any, config: ppo.PPOConfig, scenario: Scenario, obs_stats: Any = None
-    ) -> None:
-        if isinstance(state_or_params, ppo.TrainState):
-            params = state_or_params.params
-            obs_stats = state_or_params.obs_stats if obs_stats is None else obs_stats
-        else:
-            params = state_or_params
-        if jnp.ndim(params["params"]["log_std"]) != 1:
-            raise ValueError("OnlineAllocator: batched params; pick one agent (seed_index)")
-        if config.normalize_obs and obs_stats is None:
-            raise ValueError("OnlineAllocator: config.normalize_obs is set, pass the obs_stats")
+    def __init__(self, state: Any, config: Any, scenario: Scenario) -> None:
+        if agents.num_agents(state):
+            raise ValueError("OnlineAllocator: batched train state; pick one agent (seed_index)")
+        spec = agents.spec_of(config)
         self.config, self.scenario = config, scenario
-        self.params, self.obs_stats = params, obs_stats
-        actor = _actor(params, obs_stats if config.normalize_obs else None, config)
-        self._allocate = jax.jit(make_allocate(actor, scenario))
+        self.policy_params = spec.policy_params(state)
+        actor = agents.make_actor(state, config)
+        action_map = agents.action_map_of(config)
+        self._allocate = jax.jit(make_allocate(actor, scenario, action_map))
         self._update = jax.jit(_packed_info(make_update(scenario)))
         self._update_whitened = jax.jit(_packed_info(make_update(scenario, whitened=True)))
-        self._cycle = jax.jit(_packed_info(make_cycle(actor, scenario)))
+        self._cycle = jax.jit(_packed_info(make_cycle(actor, scenario, action_map)))
 
         self._dtype = scenario.P1.dtype
         self._np_dtype = np.dtype(self._dtype)
@@ -194,8 +192,8 @@ class OnlineAllocator:
     def from_checkpoint(cls, path: str | Path, seed_index: int = 0) -> OnlineAllocator:
         """From a `checkpoint.save` directory; `seed_index` picks one agent of a seed batch."""
         state, config, scenario = checkpoint.load(path)
-        if state.update.ndim == 1:
-            state = checkpoint.seed_state(state, seed_index)
+        if agents.num_agents(state):
+            state = agents.select_agent(state, seed_index)
         elif seed_index != 0:
             raise ValueError(f"from_checkpoint: {path} holds one agent, seed_index={seed_index}")
         return cls(state, config, scenario)

@@ -1,0 +1,158 @@
+"""What every agent shares: config checks, the masked mean, typed keys, the progress line,
+and the compile cache behind `train` / `train_many`.
+
+An agent is a module that builds an `AgentSpec` (see `sc3jax.agents.registry`) whose
+`make_train(config)` returns a pure ``train(key, scenario) -> (state, metrics)``.
+`train` and `train_many` here jit it once per (config, shapes, options) for every agent.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sc3jax.loop.scenario import Scenario
+
+Array = jax.Array
+
+#: `compiler_options` for short runs (tests, smoke checks): about half the XLA:CPU compile
+#: time, a little slower to run.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+# --------------------------------------------------------------------------- config checks
+
+
+def is_int(value: Any) -> bool:
+    """An int that is not a bool."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def is_real(value: Any) -> bool:
+    """A finite int or float that is not a bool."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+class ConfigChecker:
+    """Validation of a config dataclass's fields; every failure names `Type.field`, the
+    allowed range and the value (one `ValueError`)."""
+
+    def __init__(self, config: Any) -> None:
+        self.config = config
+
+    def require(self, ok: bool, name: str, rule: str) -> None:
+        if not ok:
+            value = getattr(self.config, name)
+            raise ValueError(f"{type(self.config).__name__}.{name}: {rule}, got {value!r}")
+
+    def ints(self, names: Iterable[str], minimum: int) -> None:
+        for name in names:
+            v = getattr(self.config, name)
+            self.require(is_int(v) and v >= minimum, name, f"must be an int >= {minimum}")
+
+    def bools(self, names: Iterable[str]) -> None:
+        for name in names:
+            self.require(isinstance(getattr(self.config, name), bool), name, "must be a bool")
+
+    def positive(self, names: Iterable[str]) -> None:
+        for name in names:
+            v = getattr(self.config, name)
+            self.require(is_real(v) and v > 0, name, "must be a finite number > 0")
+
+    def non_negative(self, names: Iterable[str]) -> None:
+        for name in names:
+            v = getattr(self.config, name)
+            self.require(is_real(v) and v >= 0, name, "must be a finite number >= 0")
+
+    def interval(self, name: str, low: float, high: float, closed_low: bool) -> None:
+        v = getattr(self.config, name)
+        inside = is_real(v) and (low <= v if closed_low else low < v) and v <= high
+        self.require(inside, name, f"must lie in {'[' if closed_low else '('}{low:g}, {high:g}]")
+
+    def choice(self, name: str, choices: Iterable[str]) -> None:
+        choices = tuple(choices)
+        self.require(getattr(self.config, name) in choices, name, f"must be one of {choices}")
+
+
+# --------------------------------------------------------------------------- small pieces
+
+
+def masked_mean(x: Array, mask: Array) -> Array:
+    """Mean of the finite entries of `x` where `mask`; NaN where there are none (a metric
+    of "no episode ended in this update" must not read as 0)."""
+    mask = mask & jnp.isfinite(x)
+    n = jnp.sum(mask)
+    return jnp.where(n > 0, jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(n, 1), jnp.nan)
+
+
+def as_typed_key(key: Array) -> Array:
+    """Accept both `jax.random.key` (typed) and legacy `PRNGKey` (uint32) keys."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return key
+    return jax.random.wrap_key_data(key)
+
+
+class _Progress:
+    """Host-side display state of the progress line (first report time, last print)."""
+
+    start: float = 0.0
+    start_steps: float = 0.0
+    last: float = 0.0
+
+
+def report_progress(
+    tag: str, update: Array, env_steps: Array, cost: Array, every: int, total: int
+) -> None:
+    """Print `steps/total, steps/s, mean cost`, at most every 2 s (via jax.debug.callback).
+
+    The rate counts from the first report, so compilation is not in it. Under
+    `train_many` the values arrive batched over agents: their mean is shown.
+    """
+    now = time.perf_counter()
+    steps = float(np.mean(env_steps))
+    if int(np.max(update)) <= every:
+        _Progress.start, _Progress.start_steps, _Progress.last = now, steps, 0.0
+    if now - _Progress.last < 2.0 and steps < total:
+        return
+    _Progress.last = now
+    rate = (steps - _Progress.start_steps) / max(now - _Progress.start, 1e-9)
+    rate_text = f"{rate:>8.0f} steps/s" if steps > _Progress.start_steps else " " * 16
+    print(f"[{tag}] {steps:>9.0f}/{total} env-steps  {rate_text}  "
+          f"mean cost {float(np.nanmean(cost)):.4g}", flush=True)  # fmt: skip
+
+
+# --------------------------------------------------------------------------- compile cache
+
+
+@functools.lru_cache(maxsize=32)
+def compiled_train(
+    make_train: Callable[[Any], Callable],
+    config: Any,
+    batched: bool,
+    options: tuple[tuple[str, Any], ...],
+) -> Callable:
+    """`jax.jit` of `make_train(config)` (vmapped when `batched`), cached per arguments:
+    one compilation per config, batching and compiler options (and input shapes)."""
+    fn = make_train(config)
+    return jax.jit(jax.vmap(fn) if batched else fn, compiler_options=dict(options) or None)
+
+
+def broadcast_scenarios(scenarios: Scenario, n: int) -> Scenario:
+    """A stacked scenario with leading axis n: an unbatched one is shared by all n."""
+    if scenarios.Phi.ndim == 2:
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), scenarios)
+    if scenarios.Phi.shape[0] != n:
+        raise ValueError(f"train_many: {n} keys but {scenarios.Phi.shape[0]} scenarios")
+    return scenarios
+
+
+def options_key(compiler_options: dict | None) -> tuple[tuple[str, Any], ...]:
+    """Compiler options as a hashable, order-independent cache key."""
+    return tuple(sorted((compiler_options or {}).items()))

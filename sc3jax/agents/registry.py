@@ -1,0 +1,171 @@
+"""The agent registry and the functions every agent gets from it (model §4, §6).
+
+An agent module builds one `AgentSpec` and registers it. Everything else is
+generic over the spec, chosen by the config's type:
+
+    state, metrics = train(key, scenario, config)           # jitted, cached per config
+    states, metrics = train_many(keys, scenarios, config)   # vmap over a leading axis
+    actor = make_actor(state, config)                       # obs -> action
+    bound = as_scheme(state, config)                        # a `BoundScheme` for evaluation
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+
+from sc3jax.agents.core import broadcast_scenarios, compiled_train, options_key
+from sc3jax.loop.env import Observation
+from sc3jax.loop.scenario import Scenario
+from sc3jax.loop.wrappers import ActionMap, get_action_map
+from sc3jax.schemes.actor import actor_scheme
+from sc3jax.schemes.registry import BoundScheme, Scheme
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSpec:
+    """What the generic machinery needs to know of one agent.
+
+    Attributes:
+      name: registry name ("ppo", "sac", "td3"), also the checkpoint's agent tag.
+      config_type: the agent's frozen config dataclass (its fields are CLI flags).
+      presets: named field overrides of the config ("tuned", ...).
+      make_train: config -> pure ``train(key, scenario) -> (state, metrics)``.
+      init_state: (key, scenario, config) -> a fresh train state (checkpoint templates).
+      policy_params: train state -> the pytree the deterministic actor needs.
+      policy_action: (policy_params, obs, config) -> deterministic action.
+      action_type: config -> the action map's name ("allocation" or "scheduling").
+    """
+
+    name: str
+    config_type: type
+    presets: Mapping[str, Mapping[str, Any]]
+    make_train: Callable[[Any], Callable[[Array, Scenario], tuple[Any, dict]]]
+    init_state: Callable[[Array, Scenario, Any], Any]
+    policy_params: Callable[[Any], Any]
+    policy_action: Callable[[Any, Observation, Any], Array]
+    action_type: Callable[[Any], str] = lambda config: "allocation"  # noqa: E731
+
+
+AGENTS: dict[str, AgentSpec] = {}
+
+
+def register_agent(spec: AgentSpec) -> AgentSpec:
+    """Add `spec` to the registry (names and config types are unique)."""
+    if spec.name in AGENTS or any(s.config_type is spec.config_type for s in AGENTS.values()):
+        raise ValueError(f"agent: {spec.name!r} is registered already")
+    AGENTS[spec.name] = spec
+    return spec
+
+
+def get_agent(name: str) -> AgentSpec:
+    """The agent registered under `name`; unknown names raise a `ValueError` listing them."""
+    try:
+        return AGENTS[name]
+    except KeyError:
+        raise ValueError(f"algo: unknown agent {name!r}; known agents are {list(AGENTS)}") from None
+
+
+def spec_of(config: Any) -> AgentSpec:
+    """The agent whose config type `config` is."""
+    for spec in AGENTS.values():
+        if type(config) is spec.config_type:
+            return spec
+    raise TypeError(f"no registered agent has config type {type(config).__name__}")
+
+
+def make_config(name: str, preset: str = "", **fields: Any) -> Any:
+    """Config of agent `name`: its defaults, then preset `preset` (if any), then `fields`."""
+    spec = get_agent(name)
+    if preset and preset not in spec.presets:
+        raise ValueError(f"preset: agent {name!r} has presets {list(spec.presets)}, got {preset!r}")
+    return spec.config_type(**{**(spec.presets[preset] if preset else {}), **fields})
+
+
+def train(
+    key: Array, scenario: Scenario, config: Any, compiler_options: dict | None = None
+) -> tuple[Any, dict[str, Array]]:
+    """Train one agent: ``make_train(config)(key, scenario)`` under `jit`.
+
+    Args:
+      key: PRNG key (typed or legacy).
+      scenario: an unbatched scenario.
+      config: any registered agent's config (it picks the agent).
+      compiler_options: passed to XLA (e.g. `core.FAST_COMPILE`).
+
+    Returns:
+      (train state, metrics): metrics are (num_records,) arrays (see the agent's
+      `make_train`). Compiled once per config, shapes and options.
+    """
+    fn = compiled_train(spec_of(config).make_train, config, False, options_key(compiler_options))
+    return fn(key, scenario)
+
+
+def train_many(
+    keys: Array, scenarios: Scenario, config: Any, compiler_options: dict | None = None
+) -> tuple[Any, dict[str, Array]]:
+    """Train len(keys) agents in one program: `jax.vmap` of `train` over the leading axis.
+
+    Args:
+      keys: (n,) keys.
+      scenarios: a `scenario.stack` of n scenarios, or one unbatched scenario shared by all.
+      config: any registered agent's config.
+      compiler_options: passed to XLA.
+
+    Returns:
+      (train states, metrics), each with the leading axis n.
+    """
+    scenarios = broadcast_scenarios(scenarios, keys.shape[0])
+    fn = compiled_train(spec_of(config).make_train, config, True, options_key(compiler_options))
+    return fn(keys, scenarios)
+
+
+def make_actor(state: Any, config: Any) -> Callable[[Observation], Array]:
+    """The trained agent's deterministic actor obs -> action (normalisation included)."""
+    spec = spec_of(config)
+    params = spec.policy_params(state)
+    return lambda obs: spec.policy_action(params, obs, config)
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentPolicy:
+    """The scheme factory of one agent config: ``AgentPolicy(config)(policy_params)`` is
+    the `drl` (or `scheduling`) scheme of those parameters (model §3.6–3.7). Hashable."""
+
+    config: Any
+
+    def __call__(self, params: Any) -> Scheme:
+        spec = spec_of(self.config)
+        actor = lambda obs: spec.policy_action(params, obs, self.config)  # noqa: E731
+        return actor_scheme(actor, spec.action_type(self.config))
+
+
+def as_scheme(state: Any, config: Any, name: str = "drl") -> BoundScheme:
+    """A trained agent as a `BoundScheme` (deterministic actor, model §3.6): pass it to
+    `sc3jax.evaluation.evaluate`; agents of one config share one compiled evaluation."""
+    return BoundScheme(AgentPolicy(config), spec_of(config).policy_params(state), name)
+
+
+def action_map_of(config: Any) -> ActionMap:
+    """The action map (model §1.2) of the agent that `config` configures."""
+    return get_action_map(spec_of(config).action_type(config))
+
+
+def agent_scheme(state: Any, config: Any) -> Scheme:
+    """The trained agent as a plain `Scheme` (key, EnvState, scenario) -> B."""
+    return as_scheme(state, config).scheme
+
+
+def num_agents(state: Any) -> int:
+    """0 for one agent's train state, n for a seed batch from `train_many`."""
+    return int(state.key.shape[0]) if state.key.ndim == 1 else 0
+
+
+def select_agent(state: Any, index: int) -> Any:
+    """The `index`-th agent of a seed-batched train state."""
+    return jax.tree.map(lambda a: a[index], state)

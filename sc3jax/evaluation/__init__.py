@@ -1,0 +1,30 @@
+"""Evaluation (model §7): common-random-number evaluation of any scheme, and sweeps.
+
+`evaluation.evaluate` never imports an agent: a trained agent reaches it as a
+`BoundScheme` (`sc3jax.agents.as_scheme`). `evaluation.sweep` trains agents for
+its `drl` rows and is imported on its own (`from sc3jax.evaluation import sweep`).
+"""
+
+from sc3jax.evaluation.evaluate import (
+    RESULT_KEYS,
+    EvalResult,
+    episode_metrics,
+    evaluate,
+    evaluate_stacked,
+    format_table,
+    pooled,
+    rollout,
+    summarize,
+)
+
+__all__ = [
+    "RESULT_KEYS",
+    "EvalResult",
+    "episode_metrics",
+    "evaluate",
+    "evaluate_stacked",
+    "format_table",
+    "pooled",
+    "rollout",
+    "summarize",
+]

@@ -1,0 +1,127 @@
+"""Action maps and auto-reset: the wrappers every trainer and adapter puts around the loop.
+
+`env.step_bandwidth(key, state, B, scenario)` is the one step of the loop. An agent
+acts in its own action space; an *action map* turns its action into bandwidths
+(model §1.2), and *auto-reset* starts a fresh episode where one ended (for
+trainers; evaluation never resets). Both are plain function wrappers, composable
+in the style of gymnax's auto-resetting step and brax's ``Wrapper``:
+
+    step = with_auto_reset(with_action_map(action_to_bandwidth))
+    state, obs, reward, done, info = step(key, state, action, scenario)
+
+`agent_step(action, auto_reset)` returns the composed step for a named action type.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from sc3jax.loop.env import EnvState, Observation, reset, step_bandwidth
+from sc3jax.loop.scenario import Scenario
+
+Array = jax.Array
+StepResult = tuple[EnvState, Observation, Array, Array, dict[str, Any]]
+#: step(key, state, action, scenario) -> (state, obs, reward, done, info)
+StepFn = Callable[[Array, EnvState, Array, Scenario], StepResult]
+#: action_map(action (..., K), B_max) -> bandwidths (..., K) in Hz
+ActionMap = Callable[[Array, Array], Array]
+
+
+def action_to_bandwidth(action: Array, B_max: Array) -> Array:
+    """B_k = (a_k + 1) / Σ_i (a_i + 1) · B_max, a clipped to [−1, 1]; equal split if Σ = 0
+    (paper eq. B_k, model §1.2). Leading axes of `action` are kept."""
+    w = jnp.clip(action, -1.0, 1.0) + 1.0
+    total = jnp.sum(w, axis=-1, keepdims=True)
+    K = action.shape[-1]
+    share = jnp.where(total > 0, w / jnp.where(total > 0, total, 1.0), 1.0 / K)
+    return share * B_max
+
+
+def schedule_to_bandwidth(mask: Array, B_max: Array) -> Array:
+    """Transmission schedule → bandwidths (model §1.2, §3.7): the sensors with
+    mask_k > 0.5 split B_max equally, the others get 0; none scheduled → B = 0 for all
+    (no transmission this cycle). `mask` (..., K); leading axes are kept."""
+    active = (mask > 0.5).astype(jnp.result_type(mask, float))
+    n = jnp.sum(active, axis=-1, keepdims=True)
+    return active * (B_max / jnp.maximum(n, 1.0))
+
+
+#: Action types of the agents: "allocation" (a ∈ [−1, 1]^K, eq. B_k) and "scheduling"
+#: (a 0/1 mask, the scheduled sensors split B_max equally).
+ACTION_MAPS: dict[str, ActionMap] = {
+    "allocation": action_to_bandwidth,
+    "scheduling": schedule_to_bandwidth,
+}
+
+
+def get_action_map(action: str) -> ActionMap:
+    """The action map registered under `action`; unknown names raise a `ValueError`."""
+    try:
+        return ACTION_MAPS[action]
+    except KeyError:
+        raise ValueError(f"action: must be one of {tuple(ACTION_MAPS)}, got {action!r}") from None
+
+
+def with_action_map(action_map: ActionMap, step: Callable = step_bandwidth) -> StepFn:
+    """`step` driven by an agent's action: B = action_map(action, B_max), then `step`.
+
+    Args:
+      action_map: maps an action (K,) and B_max to bandwidths (K,).
+      step: a bandwidth-driven step (default `env.step_bandwidth`).
+
+    Returns:
+      step(key, state, action, scenario) -> (state, obs, reward, done, info).
+    """
+
+    def step_action(key: Array, state: EnvState, action: Array, scenario: Scenario):
+        return step(key, state, action_map(action, scenario.B_max), scenario)
+
+    return step_action
+
+
+def with_auto_reset(step: StepFn) -> StepFn:
+    """`step`, then a fresh `env.reset` where the episode ended (for trainers).
+
+    The key is split into (step key, reset key). The returned state and observation
+    are the next episode's first ones where done; the pre-reset observation is in
+    info["final_obs"] (needed to bootstrap the value at truncation, model §1.10).
+
+    Args:
+      step: step(key, state, action, scenario) without reset.
+
+    Returns:
+      The auto-resetting step, same signature.
+    """
+
+    def step_auto(key: Array, state: EnvState, action: Array, scenario: Scenario):
+        k_step, k_reset = jax.random.split(key)
+        next_state, obs, reward, done, info = step(k_step, state, action, scenario)
+        reset_state, reset_obs = reset(k_reset, scenario)
+        pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
+        info = {**info, "final_obs": obs}
+        return (
+            jax.tree.map(pick, reset_state, next_state),
+            jax.tree.map(pick, reset_obs, obs),
+            reward,
+            done,
+            info,
+        )
+
+    return step_auto
+
+
+@functools.cache
+def agent_step(action: str = "allocation", auto_reset: bool = False) -> StepFn:
+    """The step of an agent with action type `action` (see `ACTION_MAPS`), optionally
+    auto-resetting; the same function object for the same arguments (cached)."""
+    step = with_action_map(get_action_map(action))
+    return with_auto_reset(step) if auto_reset else step
+
+
+#: The allocation agent's step (action a ∈ [−1, 1]^K, no reset): what the adapters drive.
+step = agent_step("allocation")
