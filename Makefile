@@ -1,7 +1,7 @@
 PY := .venv/bin/python
 PIP := .venv/bin/pip
 
-.PHONY: install test test-all lint run evaluate clean
+.PHONY: install test test-all lint run evaluate clean reproduce reproduce-quick
 
 .venv/.installed: pyproject.toml
 	python3 -m venv .venv
@@ -11,26 +11,27 @@ PIP := .venv/bin/pip
 
 install: .venv/.installed
 
-test: install
-	$(PY) -m pytest -q
-
-test-all: install
-	$(PY) -m pytest -q -m ""
-
+# ruff, and the one-way import rule between the packages (import-linter's layers contract).
 lint: install
 	.venv/bin/ruff check sc3jax tests experiments
+	.venv/bin/lint-imports
 
-# The main job: train the PPO allocator on the paper default (B_max = 50 kHz, 4e5 steps),
-# then evaluate it next to every baseline on 1000 common-random-number episodes.
+# The fast suite (what CI runs), on both cores; `test-all` adds the tests marked slow.
+test: lint
+	$(PY) -m pytest -q -n 2
+
+test-all: lint
+	$(PY) -m pytest -q -n 2 -m ""
+
+# The main job: train the PPO allocator (tuned preset, B_max = 50 kHz, 4e5 steps), then
+# evaluate it next to every baseline on 1000 common-random-number episodes.
 run: install
-	.venv/bin/sc3jax train --preset tuned --seeds 1 --out runs/main
+	.venv/bin/sc3jax train --seeds 1 --out runs/main
 
 evaluate: install
 	.venv/bin/sc3jax evaluate --b-max 50000 --episodes 1000 --seed 0
 
-.PHONY: reproduce reproduce-quick
-
-# Every figure of SPEC §5 (experiments/reproduce.py: one process, shared compilations):
+# Every figure of model §5 (experiments/reproduce.py: one process, shared compilations):
 # full budgets into runs/<figure>, or --quick smoke budgets into runs/quick/<figure>.
 reproduce: install
 	$(PY) -m experiments.reproduce

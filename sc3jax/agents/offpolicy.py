@@ -236,7 +236,7 @@ def init_state(
     key: Array, scenario: Scenario, config: OffPolicyConfig, algorithm: Algorithm
 ) -> OffPolicyState:
     """Fresh learner, an empty buffer and `num_envs` reset environments."""
-    K, N, C = scenario.num_sensors, config.num_envs, config.capacity
+    K, N, capacity = scenario.num_sensors, config.num_envs, config.capacity
     sizes = observation_sizes(scenario)
     dtype = scenario.P1.dtype
     key = as_typed_key(key)
@@ -244,13 +244,13 @@ def init_state(
     dummy = dummy_observation(sizes, dtype)
     learner = algorithm.init_learner(k_actor, k_critic, dummy, K, dtype, config)
     env_state, obs = jax.vmap(reset, in_axes=(0, None))(jax.random.split(k_reset, N), scenario)
-    empty = Observation(*(jnp.zeros((C, s), dtype) for s in sizes))
+    empty = Observation(*(jnp.zeros((capacity, s), dtype) for s in sizes))
     buffer = Buffer(
         obs=empty,
-        action=jnp.zeros((C, K), dtype),
-        reward=jnp.zeros((C,), dtype),
+        action=jnp.zeros((capacity, K), dtype),
+        reward=jnp.zeros((capacity,), dtype),
         next_obs=empty,
-        terminated=jnp.zeros((C,), bool),
+        terminated=jnp.zeros((capacity,), bool),
         ptr=jnp.zeros((), jnp.int32),
         size=jnp.zeros((), jnp.int32),
     )

@@ -221,7 +221,7 @@ def init_state(key: Array, scenario: Scenario, config: SACConfig) -> OffPolicySt
     return offpolicy.init_state(key, scenario, config, SAC)
 
 
-SPEC = register_agent(
+AGENT = register_agent(
     AgentSpec(
         name="sac",
         config_type=SACConfig,

@@ -200,7 +200,7 @@ def init_state(key: Array, scenario: Scenario, config: TD3Config) -> OffPolicySt
     return offpolicy.init_state(key, scenario, config, TD3)
 
 
-SPEC = register_agent(
+AGENT = register_agent(
     AgentSpec(
         name="td3",
         config_type=TD3Config,

@@ -13,7 +13,7 @@ Requires ``brax`` (pinned ``brax==0.14.2``, extra ``sc3jax[interop]``); only thi
 
 State (``brax.envs.base.State``):
 
-- ``pipeline_state``: the `sc3jax.env.EnvState` (x, x̂, P, |h|², t, counters);
+- ``pipeline_state``: the `sc3jax.loop.env.EnvState` (x, x̂, P, |h|², t, counters);
 - ``obs``: float32 (K + n + n(n+1)/2,), the groups of `env.Observation` concatenated as
   ``[channel | xhat | cov]`` (same layout as `sc3jax.compat.gym.SC3GymEnv`, `split_obs`
   cuts it);
@@ -35,7 +35,7 @@ process noise, measurement noise and channel draws are fresh every cycle. brax's
 (and so ``rng``) is never restored. Replaying that cached state would start every episode
 of an environment slot from the same x_1 and channel. So `step` itself overwrites
 ``info["first_pipeline_state"]`` / ``info["first_obs"]`` every cycle with a fresh
-`sc3jax.env.reset` drawn from the advancing key: whatever the wrapper swaps in when an
+`sc3jax.loop.env.reset` drawn from the advancing key: whatever the wrapper swaps in when an
 episode ends (by termination or by the EpisodeWrapper's truncation) is a new, independent
 initial state whose observation matches it. (Re-drawing the state only when a step sees
 t == 0 would not do: the channel is observed, so the policy would already have acted on
@@ -202,7 +202,7 @@ class SC3BraxEnv(Env):
 def brax_scheme(policy: Callable[[Array, Array], tuple[Array, Any]]) -> Scheme:
     """A brax inference function ``policy(obs, key) -> (action, extras)`` (e.g.
     ``make_policy(params, deterministic=True)`` of ppo/sac/apg) as an sc3jax allocation
-    scheme, for `sc3jax.evaluate.evaluate`: B = eq. B_k of the action on the flat
+    scheme, for `sc3jax.evaluate`: B = eq. B_k of the action on the flat
     observation. The scheme's own key is passed to the policy (unused when deterministic)."""
 
     def scheme(k: Array, state: sc3env.EnvState, scenario: Scenario) -> Array:

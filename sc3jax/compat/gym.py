@@ -81,7 +81,7 @@ def _step(key: jax.Array, state: env.EnvState, action: jax.Array, scenario: Scen
 
 
 class SC3GymEnv(gym.Env):
-    """Gymnasium environment over `sc3jax.env` (see the module docstring)."""
+    """Gymnasium environment over `sc3jax.loop.env` (see the module docstring)."""
 
     metadata = {"render_modes": []}
 

@@ -226,5 +226,6 @@ def numpy_observation(
     snr = h2 * np.asarray(p, np.float64) * K / (B_max * N0)
     iu = np.triu_indices(P.shape[-1])
     Pu = P[..., iu[0], iu[1]]
+    # the literals are env.SNR_FLOOR and env.CHANNEL_DB_SCALE: this module imports no JAX
     channel = 10 * np.log10(np.maximum(snr, 1e-10)) / 20.0
     return channel, np.asarray(xhat, np.float64), np.sign(Pu) * np.log1p(np.abs(Pu))

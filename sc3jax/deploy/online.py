@@ -31,9 +31,8 @@ Underneath are pure functions for functional use (`make_allocate`,
 scenario and the twin (x̂, P) passed explicitly). The class holds the twin
 and the last update's info (`info`: throughput, precision π, posterior x̂_t,
 P_t, expected_cost) and jits these with the actor parameters and the scenario
-closed over and the info packed into one array: at a few µs of dispatch per
-argument or result leaf, that halves the per-cycle latency
-(experiments/bench_online.py).
+closed over and the info packed into one array, because every argument or result
+leaf costs dispatch time (latency: experiments/bench_online.py, README).
 """
 
 from __future__ import annotations

@@ -166,7 +166,7 @@ def run_sweep(
         if name != "drl":
             get_scheme(name)
     if "drl" in schemes and drl is None:
-        raise ValueError("schemes: 'drl' needs a trainer (use sc3jax.sweep.drl_runner)")
+        raise ValueError("schemes: 'drl' needs a trainer (use sc3jax.evaluation.sweep.drl_runner)")
     points = grid.points()
     scenarios = [grid.scenario(p) for p in points]  # validates every point before compiling
     out_dir = Path(out_dir)

@@ -1,8 +1,8 @@
-"""Uplink channel of the SC3 loop (paper §II-B, §II-A eq. 6; SPEC §1.1, §1.3–1.4, §2).
+"""Uplink channel of the SC3 loop (paper §II-B, §II-A eq. 6; model §1.1, §1.3–1.4, §2).
 
 Air-to-ground path loss (paper eqs. 9–11), Rayleigh small-scale fading, the
 finite-blocklength rate (Polyanskiy normal approximation) with the clamp of
-SPEC §1.3, and the rate-to-distortion map of eq. (6), written as a precision
+model §1.3, and the rate-to-distortion map of eq. (6), written as a precision
 so that a silent sensor is exact (no inf, no NaN).
 """
 
@@ -18,6 +18,12 @@ Array = jax.Array
 
 LOG2E = math.log2(math.e)
 SPEED_OF_LIGHT = 3e8
+#: Cap of the SNR γ inside the rate: a float32 bandwidth of ~1e-33 Hz must not give γ = inf
+#: (model §1.3); no physical link comes near it.
+SNR_CAP = 1e30
+#: Cap of the exponent 2ρD ln 2 in the precision 2^{2ρD} − 1: e^69 ≈ 1e30 stays finite in
+#: float32, and at the cap the distortion is ~1e-30 σ_y², i.e. negligible (model §1.4).
+PRECISION_EXPONENT_CAP = 69.0
 
 
 def path_loss_db(
@@ -60,7 +66,7 @@ def large_scale_gain(path_loss: np.ndarray) -> np.ndarray:
 
 
 def draw_channel(key: Array, g: Array) -> Array:
-    """|h_k|² = g_k |s_k|², |s_k|² ~ Exp(1) i.i.d. (Rayleigh, SPEC §1.1)."""
+    """|h_k|² = g_k |s_k|², |s_k|² ~ Exp(1) i.i.d. (Rayleigh, model §1.1)."""
     return g * jax.random.exponential(key, g.shape, dtype=g.dtype)
 
 
@@ -78,7 +84,7 @@ def snr(B: Array, h2: Array, p: Array, N0: Array) -> Array:
 
 
 def fbl_rate(B: Array, h2: Array, p: Array, N0: Array, T: Array, eps: Array) -> Array:
-    """Finite-blocklength rate R_k(B_k) in bit/s (paper eq. 13, SPEC §1.3).
+    """Finite-blocklength rate R_k(B_k) in bit/s (paper eq. 13, model §1.3).
 
     R = B log2(1+γ) − sqrt(B V / T) Q^{-1}(ε) + log2(B T) / (2T),
     V = (1 − (1+γ)^{-2}) (log2 e)²,
@@ -89,7 +95,7 @@ def fbl_rate(B: Array, h2: Array, p: Array, N0: Array, T: Array, eps: Array) -> 
     positive = B > 0
     B_safe = jnp.where(positive, B, 1.0)
     # not h2 p / (B N0): see `snr`; capped so that a float32 B ~ 1e-33 Hz cannot give γ = inf
-    gamma = jnp.minimum((h2 * p / N0) / B_safe, 1e30)
+    gamma = jnp.minimum((h2 * p / N0) / B_safe, SNR_CAP)
     shannon = B_safe * jnp.log1p(gamma) * LOG2E  # log1p: exact at tiny γ in float32
     V = -jnp.expm1(-2 * jnp.log1p(gamma)) * LOG2E**2  # 1 − (1+γ)^{-2}, accurate at small γ
     disp = B_safe * V / T
@@ -109,10 +115,10 @@ def distortion_precision(D: Array, rho: Array, signal_var: Array) -> Array:
     """λ_k = 1/σ_n,k² = (2^{2ρD_k} − 1) / σ_y,k² (inverse of paper eq. 6).
 
     λ = 0 for D = 0 (the reading carries no information). `expm1` keeps small
-    ρD accurate; the exponent is capped so that float32 never overflows (at the
-    cap the distortion is ~1e-30 σ_y², i.e. negligible).
+    ρD accurate; the exponent is capped at `PRECISION_EXPONENT_CAP` so that float32
+    never overflows.
     """
-    exponent = jnp.minimum(2 * rho * D * math.log(2.0), 69.0)
+    exponent = jnp.minimum(2 * rho * D * math.log(2.0), PRECISION_EXPONENT_CAP)
     return jnp.expm1(exponent) / signal_var
 
 

@@ -42,19 +42,20 @@ def dare(Phi: Array, Gamma: Array, Q: Array, R: Array) -> Array:
     """
     n = Phi.shape[-1]
     eye = jnp.eye(n, dtype=Phi.dtype)
-    G0 = Gamma @ jnp.linalg.solve(R, Gamma.T)
+    # SDA iterates (A_k, B_k, H_k): A_k → 0, H_k → S; B_k starts at Γ R^{-1} Γ^T.
+    B0 = Gamma @ jnp.linalg.solve(R, Gamma.T)
 
     def doubling(_, carry):
-        A, G, H = carry
-        W = eye + G @ H
+        A, B, H = carry
+        W = eye + B @ H
         WA = jnp.linalg.solve(W, A)
-        WG = jnp.linalg.solve(W, G)
+        WB = jnp.linalg.solve(W, B)
         A_next = A @ WA
-        G_next = symmetrize(G + A @ WG @ A.T)
+        B_next = symmetrize(B + A @ WB @ A.T)
         H_next = symmetrize(H + A.T @ H @ WA)
-        return A_next, G_next, H_next
+        return A_next, B_next, H_next
 
-    _, _, S = jax.lax.fori_loop(0, SDA_ITERATIONS, doubling, (Phi, G0, symmetrize(Q)))
+    _, _, S = jax.lax.fori_loop(0, SDA_ITERATIONS, doubling, (Phi, B0, symmetrize(Q)))
     return S
 
 
@@ -73,7 +74,7 @@ def lqr_gain(Phi: Array, Gamma: Array, R: Array, S: Array) -> Array:
 
 def lqr(Phi: Array, Gamma: Array, Q: Array, R: Array) -> tuple[Array, Array, Array]:
     """Return (G, S, M) with M = G^T (R + Γ^T S Γ) G, the weight of tr(M P_t) in the
-    LQG cost identity (SPEC §1)."""
+    LQG cost identity (model §1.12)."""
     S = dare(Phi, Gamma, Q, R)
     G = lqr_gain(Phi, Gamma, R, S)
     M = symmetrize(G.T @ (R + Gamma.T @ S @ Gamma) @ G)
@@ -85,19 +86,19 @@ def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
 
     With L = diag(√π) the whitening of the total measurement noise (π_k is the
     precision 1/(σ_w,k² + σ_n,k²), zero for a silent sensor), the whitened rows
-    Cw = L C and S = Cw P Cw^T + I ⪰ I:
+    Cw = L C and the whitened innovation covariance Z = Cw P Cw^T + I ⪰ I:
 
-        K_t = P C^T (C P C^T + W̃)^{-1} = P Cw^T S^{-1} L.
+        K_t = P C^T (C P C^T + W̃)^{-1} = P Cw^T Z^{-1} L.
 
-    Returns (Kw, Cw) with Kw = P Cw^T S^{-1} the gain on the whitened innovation;
+    Returns (Kw, Cw) with Kw = P Cw^T Z^{-1} the gain on the whitened innovation;
     a sensor with π_k = 0 has a zero row in Cw, so its gain column is exactly 0.
     """
     Cw = safe_sqrt(pi)[:, None] * C
-    S = Cw @ P @ Cw.T + jnp.eye(C.shape[0], dtype=P.dtype)
-    # S ⪰ I is SPD and well conditioned: Cholesky is exact enough and, for these tiny
-    # batched systems on CPU, ~1.5-2x faster than an LU solve.
-    # (S^{-1} Cw P)^T = P Cw^T S^{-1} since S is symmetric.
-    Kw = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(S), True), Cw @ P).T
+    Z = Cw @ P @ Cw.T + jnp.eye(C.shape[0], dtype=P.dtype)
+    # Z ⪰ I is SPD and well conditioned: Cholesky is exact enough and, for these tiny
+    # batched systems on CPU, faster than an LU solve.
+    # (Z^{-1} Cw P)^T = P Cw^T Z^{-1} since Z is symmetric.
+    Kw = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(Z), True), Cw @ P).T
     return Kw, Cw
 
 

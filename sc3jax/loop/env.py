@@ -64,7 +64,8 @@ class Observation(NamedTuple):
 
 
 def cov_sqrt(A: Array) -> Array:
-    """Symmetric square root of a PSD matrix (safe for singular covariances)."""
+    """A square-root factor F = U diag(√w) of a PSD matrix A = U diag(w) Uᵀ, so F Fᵀ = A
+    (safe for singular covariances: negative rounding of w is clipped to 0)."""
     w, U = jnp.linalg.eigh(A)
     return U * jnp.sqrt(jnp.maximum(w, 0.0))[None, :]
 

@@ -1,4 +1,4 @@
-"""The scenario: every fixed quantity of one SC3 loop (SPEC §1, §2), as a pytree.
+"""The scenario: every fixed quantity of one SC3 loop (model §1, §2), as a pytree.
 
 A `Scenario` is a `flax.struct` dataclass: its array fields are pytree leaves
 (so a stack of scenarios vmaps), while `horizon`, `unstable_steps` and
@@ -23,7 +23,7 @@ from sc3jax.loop import channel, control
 
 SIGNAL_VARIANCE_MODES = ("innovation", "second_moment")
 
-#: Keys of the scenario file (SI units, arrays as nested lists), SPEC §1.
+#: Keys of the scenario file (SI units, arrays as nested lists), model §1.
 JSON_KEYS = (
     "Phi Gamma V Q R C sigma_w2 g p N0 T eps rho B_max P1 "
     "horizon cost_threshold unstable_steps signal_variance"
@@ -73,7 +73,7 @@ K10_SPECTRAL_RADIUS = 1.1
 
 @struct.dataclass
 class Scenario:
-    """One SC3 loop (SPEC §1). Arrays in SI units; shapes with n states, m inputs, K sensors."""
+    """One SC3 loop (model §1). Arrays in SI units; shapes with n states, m inputs, K sensors."""
 
     Phi: jax.Array  # (n, n) state transition
     Gamma: jax.Array  # (n, m) input matrix
@@ -187,7 +187,7 @@ def _check_stabilisable(Phi: np.ndarray, Gamma: np.ndarray) -> None:
 
 
 def validate(**f: Any) -> dict[str, Any]:
-    """Check every scenario field (SPEC §1) on the host; return float64 arrays.
+    """Check every scenario field (model §1, §2) on the host; return float64 arrays.
 
     Raises `ValueError` naming the field and the allowed range.
     """
@@ -246,7 +246,7 @@ def validate(**f: Any) -> dict[str, Any]:
 
 
 def make_scenario(dtype: Any = None, **fields: Any) -> Scenario:
-    """Validated `Scenario` from the SPEC §1 fields (see `JSON_KEYS`); G, S, M derived.
+    """Validated `Scenario` from the model §1 fields (see `JSON_KEYS`); G, S, M derived.
 
     `dtype` defaults to JAX's default float (float32 unless x64 is enabled).
     `horizon` (40), `cost_threshold` (100), `unstable_steps` (3) and
@@ -280,7 +280,7 @@ def _random_psd(rng: np.random.Generator, n: int) -> np.ndarray:
 def paper_scenario(
     scenario_seed: int = 0, system: str = "paper", dtype: Any = None, **overrides: Any
 ) -> Scenario:
-    """The paper's default scenario (§IV-A, SPEC §2), or one of its other systems.
+    """The paper's default scenario (§IV-A, model §2), or one of its other systems.
 
     Sensor positions (uniform by area in a 5 km disc, hub 100 m up) and
     P1 = H^T H are drawn from `scenario_seed` with NumPy, in that order.
@@ -293,7 +293,7 @@ def paper_scenario(
       - "k10": K = n = m = 10, Φ with N(0,1) entries scaled to spectral radius
         `K10_SPECTRAL_RADIUS` = 1.1 (mildly unstable, so that every swept
         bandwidth matters but the loop stays stabilisable), Γ = C = V = I.
-    Any SPEC §1 field may be overridden by keyword (e.g. ``B_max=40e3``).
+    Any scenario field may be overridden by keyword (e.g. ``B_max=40e3``).
     """
     if system not in SYSTEMS:
         raise ValueError(f"system: unknown system {system!r}; choose one of {SYSTEMS}")

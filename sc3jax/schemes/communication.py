@@ -38,9 +38,9 @@ def _active_sets(snr: Array) -> Array:
 
 @register("communication")
 def communication(key: Array, state: EnvState, scenario: Scenario) -> Array:
-    """Maximise Σ_k R_k(B_k) s.t. B_k ≥ 0, Σ_k B_k ≤ B_max, globally (SPEC §3 `communication`).
+    """Maximise Σ_k R_k(B_k) s.t. B_k ≥ 0, Σ_k B_k ≤ B_max, globally (model §3.3).
 
-    R_k is the finite-blocklength rate (SPEC §1.3). It is 0 up to an onset b0_k, then
+    R_k is the finite-blocklength rate (model §1.3). It is 0 up to an onset b0_k, then
     rises, concavely, to a peak pk_k (pk_k = B_max while still rising; weak channels fall
     again past it). At an optimum every sensor is either off (B_k = 0: a bandwidth below its
     onset or past its peak can be moved at no loss) or on its rising branch [b0_k, pk_k].

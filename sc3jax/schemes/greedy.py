@@ -53,14 +53,14 @@ def _greedy_starts(K: int) -> np.ndarray:
 def expected_cost_fn(
     state: EnvState, scenario: Scenario
 ) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
-    """tr(M P_t(B)) and its gradient in B, for a batch of allocations B (n, K) (SPEC §1).
+    """tr(M P_t(B)) and its gradient in B, for a batch of allocations B (n, K) (model §1.12).
 
     Same value as `jnp.trace(M @ env.posterior_cov(B, state, scenario))` (tested), written
-    for speed with K×K quantities only: with D = diag(√π(B)), G = C P C^T, H = C P M P C^T
-    and S = I + D G D (⪰ I, factored by an unrolled Cholesky),
+    for speed with K×K quantities only: with D = diag(√π(B)), Y = C P C^T, H = C P M P C^T
+    and Z = I + D Y D (⪰ I, factored by an unrolled Cholesky),
 
-        tr(M P_t) = tr(M P) − tr(S^{-1} D H D),
-        ∂/∂π_k tr(M P_t) = −c_k^T P_t M P_t c_k = −(E H E^T)_kk,  E = I − G D S^{-1} D,
+        tr(M P_t) = tr(M P) − tr(Z^{-1} D H D),
+        ∂/∂π_k tr(M P_t) = −c_k^T P_t M P_t c_k = −(E H E^T)_kk,  E = I − Y D Z^{-1} D,
 
     (C P_t = E C P), times dπ_k/dB_k (forward mode, elementwise). The gradient is finite at
     π_k = 0, where autodiff through √π is not. Shares below ZERO_SHARE · B_max count as zero (a
@@ -69,7 +69,7 @@ def expected_cost_fn(
     s = scenario
     K = s.num_sensors
     sv = env.signal_variance(state.xhat, state.P, s)
-    G = s.C @ state.P @ s.C.T
+    Y = s.C @ state.P @ s.C.T  # prior covariance of the sensor readings' signal
     H = s.C @ state.P @ s.M @ state.P @ s.C.T
     base = jnp.trace(s.M @ state.P)
 
@@ -82,25 +82,25 @@ def expected_cost_fn(
     def reduction(pi: Array, with_grad: bool) -> tuple[Array, Array | None]:
         d = [jnp.sqrt(pi[..., i]) for i in range(K)]
         eye = lambda i, j: 1.0 if i == j else 0.0  # noqa: E731
-        L: list[list[Any]] = [[0.0] * K for _ in range(K)]  # S = L L^T, unrolled
+        L: list[list[Any]] = [[0.0] * K for _ in range(K)]  # Z = L L^T, unrolled
         for j in range(K):
-            L[j][j] = jnp.sqrt(1.0 + d[j] ** 2 * G[j, j] - sum(L[j][k] ** 2 for k in range(j)))
+            L[j][j] = jnp.sqrt(1.0 + d[j] ** 2 * Y[j, j] - sum(L[j][k] ** 2 for k in range(j)))
             for i in range(j + 1, K):
-                S_ij = d[i] * G[i, j] * d[j]
-                L[i][j] = (S_ij - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+                Z_ij = d[i] * Y[i, j] * d[j]
+                L[i][j] = (Z_ij - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
         U: list[list[Any]] = [[0.0] * K for _ in range(K)]  # L^{-1} D
         for c in range(K):
             for i in range(c, K):
                 rhs = d[c] if i == c else 0.0
                 U[i][c] = (rhs - sum(L[i][k] * U[k][c] for k in range(c, i))) / L[i][i]
-        V: list[list[Any]] = [[0.0] * K for _ in range(K)]  # L^{-T} U = S^{-1} D
+        V: list[list[Any]] = [[0.0] * K for _ in range(K)]  # L^{-T} U = Z^{-1} D
         for c in range(K):
             for i in reversed(range(K)):
                 V[i][c] = (U[i][c] - sum(L[k][i] * V[k][c] for k in range(i + 1, K))) / L[i][i]
         red = sum(d[i] * V[i][j] * H[j, i] for i in range(K) for j in range(K))
         if not with_grad:
             return red, None
-        E = [[eye(k, j) - sum(G[k, a] * d[a] * V[a][j] for a in range(K)) for j in range(K)]
+        E = [[eye(k, j) - sum(Y[k, a] * d[a] * V[a][j] for a in range(K)) for j in range(K)]
              for k in range(K)]  # fmt: skip
         quad = [
             sum(E[k][a] * H[a, b] * E[k][b] for a in range(K) for b in range(K)) for k in range(K)
@@ -120,7 +120,7 @@ def expected_cost_fn(
 
 @register("greedy")
 def greedy(key: Array, state: EnvState, scenario: Scenario) -> Array:
-    """Minimise the next-cycle expected cost tr(M P_t(B)) over Σ B ≤ B_max (SPEC §3 `greedy`).
+    """Minimise the next-cycle expected cost tr(M P_t(B)) over Σ B ≤ B_max (model §3.4).
 
     Spending more never hurts up to each sensor's rate peak pk_k (the argmax of R_k on
     [0, B_max], from `rates.rising_branch`) and never helps past it: tr(M P_t) is non-increasing

@@ -24,7 +24,7 @@ def _policy_action(policy_params, obs, config: PPOConfig):
     return policy_action(params, obs, config, obs_stats)
 
 
-SPEC = register_agent(
+AGENT = register_agent(
     AgentSpec(
         name="ppo",
         config_type=PPOConfig,
@@ -41,7 +41,7 @@ __all__ = [
     "ACTIONS",
     "DEFAULT_PRESET",
     "PRESETS",
-    "SPEC",
+    "AGENT",
     "PPOConfig",
     "TrainState",
     "Transition",

@@ -150,7 +150,7 @@ def collect_rollout(
     transitions, time-major (num_steps, num_envs, ...). The action noise and the
     environment keys are drawn for the whole rollout up front (fewer ops per step).
     """
-    N, T, K = config.num_envs, config.num_steps, scenario.num_sensors
+    N, steps, K = config.num_envs, config.num_steps, scenario.num_sensors
     dtype = scenario.P1.dtype
     reward_fn = make_training_reward(config.reward, config.reward_scale, scenario)
     scheduling = config.action == "scheduling"
@@ -199,10 +199,10 @@ def collect_rollout(
 
     k_noise, k_env = jax.random.split(key)
     if scheduling:
-        noise = jax.random.uniform(k_noise, (T, N, K), dtype)
+        noise = jax.random.uniform(k_noise, (steps, N, K), dtype)
     else:
-        noise = jax.random.normal(k_noise, (T, N, K), dtype)
-    env_keys = jax.random.split(k_env, T * N).reshape(T, N)
+        noise = jax.random.normal(k_noise, (steps, N, K), dtype)
+    env_keys = jax.random.split(k_env, steps * N).reshape(steps, N)
     carry = (
         state.obs_stats,
         state.env_state,
