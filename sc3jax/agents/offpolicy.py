@@ -31,6 +31,7 @@ head takes [trunk features, action]) — SB3's SAC/TD3 default is a 256-256 ReLU
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -48,6 +49,7 @@ from sc3jax.agents.networks import (
     Trunk,
     dummy_observation,
 )
+from sc3jax.agents.registry import AgentSpec, register_agent
 from sc3jax.loop.env import EnvState, Observation, observation_sizes, reset
 from sc3jax.loop.reward import REWARDS, make_training_reward
 from sc3jax.loop.scenario import Scenario
@@ -58,6 +60,13 @@ Params = Any
 
 
 # --------------------------------------------------------------------------- config
+
+#: Named options of both algorithms: "sb3" is SB3's defaults; "tuned" adds PPO's tuned
+#: reward and scale (model §1.12).
+PRESETS: dict[str, dict[str, Any]] = {
+    "sb3": {},
+    "tuned": {"reward": "expected", "reward_scale": 0.1},
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -398,3 +407,21 @@ def make_train(
         return jax.lax.scan(lambda s, _: cycle(s, scenario), state, None, length=config.num_cycles)
 
     return train
+
+
+def register_algorithm(
+    algorithm: Algorithm, config_type: type, presets: dict[str, dict[str, Any]]
+) -> AgentSpec:
+    """Register an off-policy algorithm as an agent: its trainer and train-state template
+    are this module's, its deterministic actor the algorithm's."""
+    return register_agent(
+        AgentSpec(
+            name=algorithm.name,
+            config_type=config_type,
+            presets=presets,
+            make_train=functools.partial(make_train, algorithm=algorithm),
+            init_state=functools.partial(init_state, algorithm=algorithm),
+            policy_params=lambda state: state.learner.actor_params,
+            policy_action=algorithm.policy_action,
+        )
+    )

@@ -31,25 +31,18 @@ from sc3jax.agents.offpolicy import (
     Algorithm,
     Buffer,
     OffPolicyConfig,
-    OffPolicyState,
     TwinQ,
     actor_output_size,
     polyak,
     twin_q,
 )
-from sc3jax.agents.registry import AgentSpec, register_agent
 from sc3jax.loop.env import Observation
-from sc3jax.loop.scenario import Scenario
 
 Array = jax.Array
 Params = Any
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SB3 sac/policies.py
-#: Named options: "sb3" is SB3's defaults; "tuned" adds PPO's tuned reward and scale.
-PRESETS: dict[str, dict[str, Any]] = {
-    "sb3": {},
-    "tuned": {"reward": "expected", "reward_scale": 0.1},
-}
+PRESETS = offpolicy.PRESETS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,24 +204,7 @@ SAC = Algorithm(
 )
 
 
-def make_train(config: SACConfig):
-    """`offpolicy.make_train` for SAC: pure ``train(key, scenario)``."""
-    return offpolicy.make_train(config, SAC)
-
-
-def init_state(key: Array, scenario: Scenario, config: SACConfig) -> OffPolicyState:
-    """`offpolicy.init_state` for SAC."""
-    return offpolicy.init_state(key, scenario, config, SAC)
-
-
-AGENT = register_agent(
-    AgentSpec(
-        name="sac",
-        config_type=SACConfig,
-        presets=PRESETS,
-        make_train=make_train,
-        init_state=init_state,
-        policy_params=lambda state: state.learner.actor_params,
-        policy_action=policy_action,
-    )
-)
+AGENT = offpolicy.register_algorithm(SAC, SACConfig, PRESETS)
+#: Pure ``train(key, scenario)`` of a config, and a fresh train state (`agents.offpolicy`).
+make_train = AGENT.make_train
+init_state = AGENT.init_state

@@ -27,24 +27,17 @@ from sc3jax.agents.offpolicy import (
     Algorithm,
     Buffer,
     OffPolicyConfig,
-    OffPolicyState,
     TwinQ,
     actor_output_size,
     polyak,
     twin_q,
 )
-from sc3jax.agents.registry import AgentSpec, register_agent
 from sc3jax.loop.env import Observation
-from sc3jax.loop.scenario import Scenario
 
 Array = jax.Array
 Params = Any
 
-#: Named options: "sb3" is SB3's defaults; "tuned" adds PPO's tuned reward and scale.
-PRESETS: dict[str, dict[str, Any]] = {
-    "sb3": {},
-    "tuned": {"reward": "expected", "reward_scale": 0.1},
-}
+PRESETS = offpolicy.PRESETS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,24 +183,7 @@ TD3 = Algorithm(
 )
 
 
-def make_train(config: TD3Config):
-    """`offpolicy.make_train` for TD3: pure ``train(key, scenario)``."""
-    return offpolicy.make_train(config, TD3)
-
-
-def init_state(key: Array, scenario: Scenario, config: TD3Config) -> OffPolicyState:
-    """`offpolicy.init_state` for TD3."""
-    return offpolicy.init_state(key, scenario, config, TD3)
-
-
-AGENT = register_agent(
-    AgentSpec(
-        name="td3",
-        config_type=TD3Config,
-        presets=PRESETS,
-        make_train=make_train,
-        init_state=init_state,
-        policy_params=lambda state: state.learner.actor_params,
-        policy_action=policy_action,
-    )
-)
+AGENT = offpolicy.register_algorithm(TD3, TD3Config, PRESETS)
+#: Pure ``train(key, scenario)`` of a config, and a fresh train state (`agents.offpolicy`).
+make_train = AGENT.make_train
+init_state = AGENT.init_state

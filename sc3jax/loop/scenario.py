@@ -128,10 +128,16 @@ class Scenario:
         return out
 
     def to_json(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1))
+        """Write the scenario file (`to_dict`) to `path`, atomically (temporary file, then
+        rename)."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=1))
+        tmp.replace(path)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], dtype: Any = None) -> Scenario:
+        """The validated scenario of a scenario-file dictionary (every key of `JSON_KEYS`)."""
         if not isinstance(data, dict):
             raise ValueError("scenario: expected a JSON object with keys " + ", ".join(JSON_KEYS))
         unknown = sorted(set(data) - set(JSON_KEYS))
@@ -144,6 +150,7 @@ class Scenario:
 
     @classmethod
     def from_json(cls, path: str | Path, dtype: Any = None) -> Scenario:
+        """Read and validate a scenario file written by `to_json` (or by hand)."""
         try:
             data = json.loads(Path(path).read_text())
         except json.JSONDecodeError as err:
@@ -248,9 +255,17 @@ def validate(**f: Any) -> dict[str, Any]:
 def make_scenario(dtype: Any = None, **fields: Any) -> Scenario:
     """Validated `Scenario` from the model §1 fields (see `JSON_KEYS`); G, S, M derived.
 
-    `dtype` defaults to JAX's default float (float32 unless x64 is enabled).
-    `horizon` (40), `cost_threshold` (100), `unstable_steps` (3) and
-    `signal_variance` ("innovation") may be omitted.
+    Args:
+      dtype: array dtype; defaults to JAX's default float (float32 unless x64 is on).
+      **fields: every key of `JSON_KEYS` (SI units); `horizon` (40), `cost_threshold`
+        (100), `unstable_steps` (3) and `signal_variance` ("innovation") may be omitted.
+
+    Returns:
+      The scenario, with G, S, M from the JAX Riccati solver (model §1.7).
+
+    Raises:
+      ValueError: a field is missing, unknown, of the wrong shape or out of range (the
+        message names the field and the allowed range; model §2).
     """
     fields = {
         "horizon": 40,
@@ -293,7 +308,15 @@ def paper_scenario(
       - "k10": K = n = m = 10, Φ with N(0,1) entries scaled to spectral radius
         `K10_SPECTRAL_RADIUS` = 1.1 (mildly unstable, so that every swept
         bandwidth matters but the loop stays stabilisable), Γ = C = V = I.
-    Any scenario field may be overridden by keyword (e.g. ``B_max=40e3``).
+
+    Args:
+      scenario_seed: NumPy seed of the sensor positions and P1 (and of Φ for "k10").
+      system: one of `SYSTEMS` (above).
+      dtype: array dtype (default: JAX's default float).
+      **overrides: any scenario field (e.g. ``B_max=40e3``), validated like the rest.
+
+    Returns:
+      The validated scenario.
     """
     if system not in SYSTEMS:
         raise ValueError(f"system: unknown system {system!r}; choose one of {SYSTEMS}")
