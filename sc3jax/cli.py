@@ -42,14 +42,27 @@ def _scenario(args: argparse.Namespace):
     return paper_scenario(scenario_seed=args.scenario_seed, system=args.system, **overrides)
 
 
-def _write_json(path: str, config: dict, scenario, results: list) -> None:
-    payload = {
-        "config": config,
-        "scenario": scenario.to_dict(),
-        "results": {r.scheme: r.to_dict() for r in results},
-    }
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(payload, indent=1))
+def _reference(results: list, name: str | None):
+    """The result of the `--paired-vs` scheme (None when not asked for or not evaluated)."""
+    return next((r for r in results if r.scheme == name), None) if name else None
+
+
+def _write_json(path: str, config: dict, scenario, results: list, reference=None) -> None:
+    """Results with the config and scenario that made them; with a `reference`, every
+    other scheme's entry carries paired_vs, diff_mean, diff_ci95 (model §7)."""
+    from sc3jax.evaluation.evaluate import paired_difference
+
+    entries = {}
+    for r in results:
+        entries[r.scheme] = r.to_dict()
+        if reference is not None and r is not reference:
+            entries[r.scheme].update(paired_difference(r, reference).to_dict())
+    payload = {"config": config, "scenario": scenario.to_dict(), "results": entries}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=1))
+    tmp.replace(path)
 
 
 def _list(values: list[str] | None) -> list[str]:
@@ -76,7 +89,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         f"B_max = {float(scenario.B_max) / 1e3:g} kHz, {args.episodes} episodes x "
         f"{scenario.horizon} cycles, seed {args.seed}: mean LQR cost per cycle"
     )
-    print(format_table(results, title))
+    reference = _reference(results, args.paired_vs)
+    print(format_table(results, title, reference))
     print(f"evaluated {len(results)} schemes in {elapsed:.1f} s")
     if args.out:
         config = {
@@ -87,8 +101,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             "scenario_file": args.scenario,
             "system": args.system,
             "scenario_seed": args.scenario_seed,
+            "paired_vs": reference.scheme if reference else None,
         }
-        _write_json(args.out, config, scenario, results)
+        _write_json(args.out, config, scenario, results, reference)
         print(f"wrote {args.out}")
     return 0
 
@@ -191,14 +206,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     title = (f"{args.algo} ({args.preset}), B_max = {float(scenario.B_max) / 1e3:g} kHz, "
              f"{args.episodes} evaluation episodes x {scenario.horizon} cycles "
              f"(eval seed {args.eval_seed})")  # fmt: skip
-    print(format_table(results, title))
+    reference = _reference(results, args.paired_vs)
+    print(format_table(results, title, reference))
     run_config = {"command": "train", "agent": args.algo,
                   "agent_config": dataclasses.asdict(config), "preset": args.preset,
                   "seeds": args.seeds, "seed": args.seed,
                   "eval_seed": args.eval_seed, "episodes": args.episodes,
                   "train_seconds": train_seconds, "scenario_file": args.scenario,
-                  "system": args.system, "scenario_seed": args.scenario_seed}  # fmt: skip
-    _write_json(str(out / "evaluation.json"), run_config, scenario, results)
+                  "system": args.system, "scenario_seed": args.scenario_seed,
+                  "paired_vs": reference.scheme if reference else None}  # fmt: skip
+    _write_json(str(out / "evaluation.json"), run_config, scenario, results, reference)
     print(f"wrote {out}/: checkpoint/, metrics.csv, learning_curve.png, evaluation.json")
     return 0
 
@@ -334,6 +351,12 @@ def _add_list_arg(p: argparse.ArgumentParser, flag: str, default: list[str], hel
                    help=f"{help}; commas or spaces (default: {' '.join(default)})")  # fmt: skip
 
 
+def _add_paired_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--paired-vs", default="greedy", metavar="NAME",
+                   help="reference scheme of the paired differences (same draws, 95%% CI); "
+                        "skipped when it is not evaluated; '' for none (default: %(default)s)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The `sc3jax` argument parser (choices and agent flags from the registries)."""
     parser = argparse.ArgumentParser(prog="sc3jax", description=__doc__,
@@ -347,6 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=1000, help="default: %(default)s")
     ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: %(default)s)")
     ev.add_argument("--out", metavar="FILE.json", help="write results with config and scenario")
+    _add_paired_arg(ev)
     ev.set_defaults(func=cmd_evaluate)
 
     tr = sub.add_parser("train", help="train agents, then evaluate them next to the baselines")
@@ -359,6 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--eval-seed", type=int, default=0, help="default: %(default)s")
     _add_list_arg(tr, "--baselines", schemes, "schemes evaluated beside the agents")
     tr.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_paired_arg(tr)
     tr.add_argument("--out", default="runs/train", metavar="DIR", help="default: %(default)s")
     _add_agent_args(tr)
     tr.set_defaults(func=cmd_train)

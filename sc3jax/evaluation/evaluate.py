@@ -231,18 +231,96 @@ def pooled(name: str, results: list[EvalResult]) -> EvalResult:
     )
 
 
-def format_table(results: list[EvalResult], title: str = "") -> str:
-    """A fixed-width table: scheme, cost ± CI, state, input, throughput, diverged."""
+# --------------------------------------------------------------------------- paired comparisons
+# Every scheme evaluated with the same key sees the same initial states, channels and
+# noises, so the per-episode cost difference to a reference scheme has far less variance
+# than the difference of two independent means (model §7). A scheme *beats* the
+# reference only when the whole 95% CI of the difference lies below 0, *trails* it when
+# the CI lies above 0, and *ties* otherwise.
+
+#: Two-sided 95% normal quantile.
+Z95 = 1.96
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedDifference:
+    """Mean per-episode cost difference (scheme − reference) on the same draws."""
+
+    scheme: str
+    paired_vs: str
+    diff_mean: float
+    diff_ci95: float
+    episodes: int  # episodes finite for both
+
+    @property
+    def verdict(self) -> str:
+        """"beats", "trails" or "ties" the reference (the 95% CI against 0)."""
+        if self.diff_mean + self.diff_ci95 < 0:
+            return "beats"
+        if self.diff_mean - self.diff_ci95 > 0:
+            return "trails"
+        return "ties"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"paired_vs": self.paired_vs, "diff_mean": self.diff_mean,
+                "diff_ci95": self.diff_ci95, "paired_episodes": self.episodes}  # fmt: skip
+
+
+def _per_episode(result: EvalResult, episodes: int) -> np.ndarray:
+    """The result's per-episode costs aligned with `episodes` reference episodes: a pooled
+    result of k evaluations on the same key (k·E costs) is averaged over its k parts per
+    episode (the seed-averaged agent on exactly the reference's draws)."""
+    costs = np.asarray(result.episode_cost, np.float64)
+    if costs.size == episodes:
+        return costs
+    if costs.size % episodes:
+        raise ValueError(f"paired: {result.scheme!r} has {costs.size} episodes, "
+                         f"not a multiple of the reference's {episodes}")  # fmt: skip
+    return costs.reshape(-1, episodes).mean(axis=0)
+
+
+def paired_difference(result: EvalResult, reference: EvalResult) -> PairedDifference:
+    """Paired difference of `result` to `reference`, both evaluated with the same key.
+
+    Args:
+      result: the scheme's evaluation (a `pooled` result of seeds is averaged per episode).
+      reference: the reference scheme's evaluation on the same key and episode count.
+
+    Returns:
+      A `PairedDifference`: mean and 95% normal CI (1.96 s/√n) of cost − reference cost
+      over the episodes that are finite for both; NaN if fewer than two are.
+    """
+    ref = np.asarray(reference.episode_cost, np.float64)
+    diff = _per_episode(result, ref.size) - ref
+    diff = diff[np.isfinite(diff)]
+    n = diff.size
+    mean = float(diff.mean()) if n else float("nan")
+    ci = float(Z95 * diff.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    return PairedDifference(result.scheme, reference.scheme, mean, ci, n)
+
+
+def format_table(
+    results: list[EvalResult], title: str = "", reference: EvalResult | None = None
+) -> str:
+    """A fixed-width table: scheme, cost ± CI, state, input, throughput, diverged; with a
+    `reference` (evaluated on the same key) also the paired difference to it ± its CI and
+    the verdict (beats / ties / trails)."""
     header = (
         f"{'scheme':<14}{'cost (95% CI)':>22}{'state':>11}{'input':>11}"
         f"{'bits/cycle':>12}{'diverged':>10}"
     )
+    if reference is not None:
+        header += f"{'vs ' + reference.scheme + ' (paired 95% CI)':>34}"
     lines = [title] if title else []
     lines += [header, "-" * len(header)]
     for r in results:
         cost = f"{r.cost_mean:.4g} ± {r.cost_ci95:.2g}"
-        lines.append(
+        line = (
             f"{r.scheme:<14}{cost:>22}{r.state_cost:>11.4g}{r.input_cost:>11.4g}"
             f"{r.throughput:>12.1f}{r.diverged:>9.1%}"
         )
+        if reference is not None and r is not reference:
+            d = paired_difference(r, reference)
+            line += f"{f'{d.diff_mean:+.3g} ± {d.diff_ci95:.2g} {d.verdict}':>34}"
+        lines.append(line)
     return "\n".join(lines)
