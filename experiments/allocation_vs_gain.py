@@ -11,13 +11,12 @@ share is the mean of B_1/B_max over 1000 evaluation episodes (the same draws
 everywhere), error bars the 95% Student-t CI over the seeds. --quick: Φ1, Φ2 ×
 g_1 ∈ {1e-13, 1e-12}. Writes allocation_vs_gain.{csv,png,json} to DIR.
 
-B_max = 100 kHz, not the paper's default 50 kHz: measured (200 episodes), at 50 kHz
-the Φ2 loop diverges under every baseline at every g_1 (equal 100%, greedy 26-100%)
-and Φ3 under equal at g_1 = 1e-14, so an agent would learn in a regime where every
-allocation fails; at 100 kHz greedy keeps all three systems stable for g_1 ≥ 3e-14
-(Φ2: 1% diverged at 3.16e-14) and already shows the paper's contrast (greedy's share
-of sensor 1 rises with g_1 for Φ1 up to ~1e-12, falls with g_1 for Φ2 and Φ3). g_1 =
-1e-14 is left out: Φ2 diverges there even at 160 kHz with greedy.
+B_max = 100 kHz, not the paper's default 50 kHz (model §5): at 50 kHz the Φ2 loop
+diverges under every baseline at every g_1, so an agent would learn in a regime where
+every allocation fails; at 100 kHz greedy keeps all three systems stable over this g_1
+range and already shows the paper's contrast (greedy's share of sensor 1 rises with g_1
+for Φ1, falls for Φ2 and Φ3). g_1 = 1e-14 is left out: Φ2 diverges there even at much
+larger budgets with greedy. Measured shares: README "Results".
 """
 
 from __future__ import annotations
@@ -25,19 +24,19 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from experiments import common
+from experiments import figures, setup, sweeps
 
 NAME = "allocation_vs_gain"
 B_MAX = 100e3
 G1 = tuple(float(f"{10 ** (e / 2):.3g}") for e in range(-27, -20))  # 3.16e-14 .. 3.16e-11
 SYSTEMS = ("paper", "phi2", "phi3")
-SPEC = common.SweepSpec(
+SPEC = sweeps.SweepSpec(
     axes={"system": SYSTEMS, "g0": G1},
     quick={"system": ("paper", "phi2"), "g0": (1e-13, 1e-12)},
     overrides={"B_max": B_MAX},
     schemes=("drl",),
 )
-FIGURE = common.ShareFigure(
+FIGURE = figures.ShareFigure(
     name=NAME,
     description="DRL bandwidth allocation vs channel gain of sensor 1 (B_max 100 kHz)",
     spec=SPEC,
@@ -57,7 +56,8 @@ FIGURE = common.ShareFigure(
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    return common.run_share_figure(FIGURE, argv)
+    setup.configure_cpu()
+    return figures.run_share_figure(FIGURE, argv)
 
 
 if __name__ == "__main__":

@@ -5,10 +5,11 @@
 Measures, after warm-up, the wall time per cycle of
   - two calls: ``B = alloc.allocate(h2); u = alloc.update(y, B, h2)``;
   - fused: ``u, B_next = alloc.cycle(y, B, h2, h2_next)`` (one compiled call);
-  - the NumPy-only actor (`sc3jax.export.numpy_actor`) forward pass alone.
+  - the NumPy-only actor (`sc3jax.deploy.export.numpy_actor`) forward pass alone.
 Inputs are NumPy arrays (as a deployment would pass them), outputs are
 converted back to NumPy, so the numbers include dispatch and transfers.
-Randomly initialised actor parameters (latency does not depend on training).
+A freshly initialised PPO agent (`ppo.init_state`; latency does not depend on training).
+Measured latencies: README.
 """
 
 from __future__ import annotations
@@ -17,16 +18,16 @@ import argparse
 import os
 import tempfile
 import time
+from collections.abc import Sequence
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+import jax
+import numpy as np
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-from sc3jax import env, networks, paper_scenario, ppo  # noqa: E402
-from sc3jax.export import export_actor_npz, numpy_actor, numpy_observation  # noqa: E402
-from sc3jax.online import OnlineAllocator  # noqa: E402
+from experiments import setup
+from sc3jax import paper_scenario
+from sc3jax.agents import networks, ppo
+from sc3jax.deploy.export import export_actor_npz, numpy_actor, numpy_observation
+from sc3jax.deploy.online import OnlineAllocator
 
 
 def _time(fn, cycles: int, repeats: int) -> tuple[float, float]:
@@ -42,18 +43,20 @@ def _time(fn, cycles: int, repeats: int) -> tuple[float, float]:
     return wall, cpu
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")  # a CPU latency, also where a GPU is
+    setup.configure_cpu(sharded=False)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=10_000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--network", default="three_path", choices=networks.NETWORKS)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
 
     s = paper_scenario()
     config = ppo.PPOConfig(network=args.network)
     K = s.num_sensors
-    params = networks.init_params(jax.random.key(0), config.network, env.observation_sizes(s), K)
-    alloc = OnlineAllocator(params, config, s)
+    agent = ppo.init_state(jax.random.key(0), s, config)
+    alloc = OnlineAllocator(agent, config, s)
     rng = np.random.default_rng(0)
     h2s = (np.asarray(s.g) * rng.exponential(size=(args.cycles + 1, K))).astype(np.float32)
     ys = rng.standard_normal((args.cycles, K)).astype(np.float32)
@@ -68,7 +71,7 @@ def main() -> None:
         _, state["B"] = alloc.cycle(ys[i], state["B"], h2s[i], h2s[i + 1])
 
     with tempfile.TemporaryDirectory() as tmp:
-        act = numpy_actor(export_actor_npz(params, config, f"{tmp}/actor.npz"))
+        act = numpy_actor(export_actor_npz(agent, config, f"{tmp}/actor.npz"))
     xhat, P = alloc.twin
     p, B_max, N0 = np.asarray(s.p), float(s.B_max), float(s.N0)
 

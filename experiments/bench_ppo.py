@@ -1,4 +1,4 @@
-"""Speed of the PPO trainer and the environment on this machine (SPEC §4).
+"""Speed of the PPO trainer and the environment on this machine (model §4).
 
     python -m experiments.bench_ppo [--quick] [--network three_path|mlp]
 
@@ -17,21 +17,17 @@ is shown beside them, since other processes on a shared machine inflate wall tim
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import os
+import time
+from collections.abc import Callable, Sequence
 
-# Tiny batched 4×4 matrix products (the environment's Kalman filter) run far faster on
-# single-threaded Eigen; must be set before JAX starts its CPU backend.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+import jax
 
-import argparse  # noqa: E402
-import dataclasses  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-
-import jax  # noqa: E402
-
-from sc3jax import env, ppo  # noqa: E402
-from sc3jax import scenario as sc  # noqa: E402
+from experiments import setup
+from sc3jax import Scenario, agents, env, paper_scenario, wrappers
+from sc3jax.agents import ppo
 
 
 def _time(fn: Callable, *args, repeats: int = 1) -> tuple[float, float, float, float]:
@@ -60,9 +56,9 @@ def _time_call(call: Callable[[], object], repeats: int = 1) -> tuple[float, ...
     return first[0] - best[0], first[1] - best[1], *best
 
 
-def env_rollout(num_envs: int, num_steps: int, scenario: sc.Scenario) -> Callable:
+def env_rollout(num_envs: int, num_steps: int, scenario: Scenario) -> Callable:
     K = scenario.num_sensors
-    step = jax.vmap(env.step_autoreset, in_axes=(0, 0, 0, None))
+    step = jax.vmap(wrappers.agent_step("allocation", auto_reset=True), in_axes=(0, 0, 0, None))
 
     def run(key: jax.Array) -> jax.Array:
         k_reset, k_act, k_env = jax.random.split(key, 3)
@@ -82,15 +78,16 @@ def env_rollout(num_envs: int, num_steps: int, scenario: sc.Scenario) -> Callabl
     return run
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
+    setup.configure_cpu(sharded=False)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer updates")
     p.add_argument("--network", default="three_path", choices=("three_path", "mlp"))
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--only", default="abcd", help="cases to run, e.g. 'ad'")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     quick = args.quick
-    scenario = sc.paper_scenario()
+    scenario = paper_scenario()
     key = jax.random.key(0)
     rows: list[tuple[str, str, float, float, float, float, str]] = []
 
@@ -135,7 +132,7 @@ def main() -> None:
         cfg = dataclasses.replace(paper, total_steps=(5 if quick else 20) * paper.batch_size)
         one = _time(ppo.make_train(cfg), key, scenario, repeats=args.repeats)
         keys = jax.random.split(key, 8)
-        many = _time_call(lambda: ppo.train_many(keys, scenario, cfg), repeats=args.repeats)
+        many = _time_call(lambda: agents.train_many(keys, scenario, cfg), repeats=args.repeats)
         add("(d) 1 seed", f"as (a), x{cfg.num_updates} upd", *one, cfg.num_updates * 2048, "")
         add(
             "(d) 8 seeds", f"train_many, 8 keys, x{cfg.num_updates} upd", *many,

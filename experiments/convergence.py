@@ -3,7 +3,7 @@
     python -m experiments.convergence [--quick] [--out DIR] [--seed 0]
 
 Trains the seeds (full: 3 × 4e5 steps, "tuned" preset on the paper's hyperparameters)
-with `ppo.train_many` in one program and records, per PPO update (2048 env steps):
+with `agents.train_many` in one program and records, per PPO update (2048 env steps):
 the mean per-cycle LQR cost of the training rollouts (stochastic policy, exploration
 noise included) and the mean episode return Σ_t −c_t of the episodes that ended in the
 update (≈ 51 episodes of ≤ 40 cycles; an episode stopped early as unstable has a
@@ -19,24 +19,26 @@ to DIR (runs/convergence).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import time
 from collections.abc import Sequence
 from typing import Any
 
-import matplotlib.pyplot as plt
+import jax
 import numpy as np
 
-from experiments import common
+from experiments import budgets, plotting, setup, sweeps, tables
+from sc3jax import agents
+from sc3jax.evaluation import evaluate, pooled
+from sc3jax.evaluation.sweep import write_csv
 
 NAME = "convergence"
 DESCRIPTION = "PPO training convergence (B_max 50 kHz)"
 B_MAX = 50e3
 METRICS = ("cost", "expected_cost", "episode_return", "episode_length")
 BASELINES = ("equal", "sensing", "communication", "greedy")
-SPEC = common.SweepSpec(axes={"B_max": (B_MAX,)}, quick={"B_max": (B_MAX,)}, schemes=BASELINES)
+SPEC = sweeps.SweepSpec(axes={"B_max": (B_MAX,)}, quick={"B_max": (B_MAX,)}, schemes=BASELINES)
 
 
 def curve_rows(metrics: dict[str, np.ndarray]) -> list[dict[str, Any]]:
@@ -50,75 +52,36 @@ def curve_rows(metrics: dict[str, np.ndarray]) -> list[dict[str, Any]]:
             vals = [float(v) for v in np.asarray(metrics[name])[:, u]]
             finite = [v for v in vals if math.isfinite(v)]
             row[f"{name}_mean"] = float(np.mean(finite)) if finite else float("nan")
-            row[f"{name}_ci95"] = common.t_ci95(finite)
+            row[f"{name}_ci95"] = tables.t_ci95(finite)
             for i, v in enumerate(vals):
                 row[f"{name}_seed{i}"] = v
         rows.append(row)
     return rows
 
 
-def _band(ax: Any, rows: list[dict], name: str, label: str, color: str) -> None:
-    steps = np.array([r["env_steps"] for r in rows], float)
-    mean = np.array([r[f"{name}_mean"] for r in rows], float)
-    ci = np.array([r[f"{name}_ci95"] for r in rows], float)
-    ax.plot(steps, mean, color=color, lw=1.4, label=label)
-    ax.fill_between(steps, mean - ci, mean + ci, color=color, alpha=0.25, lw=0)
+def _band(ax: Any, rows: list[dict], name: str, label: str) -> None:
+    plotting.draw_band(ax, [r["env_steps"] for r in rows], [r[f"{name}_mean"] for r in rows],
+                       [r[f"{name}_ci95"] for r in rows], label, color="C0")  # fmt: skip
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    import jax
-
-    from sc3jax import checkpoint, ppo
-    from sc3jax.evaluate import evaluate_agent, pooled
-
-    started, load_start = time.perf_counter(), common.load_average()
-    args = common.parse_args(DESCRIPTION, argv)
-    out = common.out_dir(args, NAME)
-    b = common.budget(args.quick)
-    config = common.ppo_config(args.quick)
-    scenario = SPEC.grid(args.quick).scenario({"B_max": B_MAX})
-    keys = jax.random.split(jax.random.key(args.seed), b["seeds"])
-    t0 = time.perf_counter()
-    states, metrics = ppo.train_many(keys, scenario, config)
-    metrics = jax.device_get(metrics)
-    train_seconds = time.perf_counter() - t0
-    rows = curve_rows(metrics)
-
-    # Final deterministic agents and the baselines, on the same evaluation draws.
-    t0 = time.perf_counter()
-    eval_key = jax.random.PRNGKey(args.seed)
-    agents = [
-        evaluate_agent(scenario, checkpoint.seed_state(states, i), config, eval_key,
-                       episodes=b["episodes"], name=f"drl_seed{i}")
-        for i in range(b["seeds"])
-    ]  # fmt: skip
-    drl = pooled("drl", agents)
-    base = common.figure_sweep(args, out, SPEC)
-    eval_seconds = time.perf_counter() - t0
-    final = {"drl": drl.to_dict(), **{a.scheme: a.to_dict() for a in agents}}
-    for r in base.rows:
-        final[r["scheme"]] = {k: r[k] for k in ("cost_mean", "cost_ci95", "diverged")}
-
-    paths = common.output_paths(out, NAME)
-    with open(paths["csv"], "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    fig, (ax_c, ax_r) = plt.subplots(1, 2, figsize=(11, 4.2))
-    _band(ax_c, rows, "cost", "PPO training rollouts (mean ± 95% CI)", "C0")
+def draw(rows: list[dict], final: dict[str, dict], path: Any, title: str) -> None:
+    """Left: training cost band and the final evaluation costs; right: episode return."""
+    fig, (ax_c, ax_r) = plotting.new_figure(plotting.TWO_PANELS, ncols=2)
+    _band(ax_c, rows, "cost", "PPO training rollouts (mean ± 95% CI)")
     colors = dict(zip(("drl", *BASELINES), ("C0", "C1", "C2", "C3", "C4"), strict=True))
     for scheme in ("drl", *BASELINES):
-        label = common.LABELS[scheme] + (" final agent" if scheme == "drl" else "") + " (eval)"
+        suffix = " final agent" if scheme == "drl" else ""
         ax_c.axhline(final[scheme]["cost_mean"], ls="--", lw=0.9, color=colors[scheme],
-                     label=label)  # fmt: skip
-    common.finish_axes(ax_c, "environment steps", "mean LQR cost per cycle", logy=True)
-    _band(ax_r, rows, "episode_return", "PPO episode return (mean ± 95% CI)", "C0")
-    common.finish_axes(ax_r, "environment steps", "episode return $\\sum_t (-c_t)$ (≤ 40 cycles)")
-    fig.suptitle(f"{DESCRIPTION}: {b['seeds']} seed(s) × {b['total_steps']:,} steps, "
-                 f"{config.batch_size} steps per update; eval {b['episodes']} episodes",
-                 fontsize=10)  # fmt: skip
-    common.save(fig, paths["png"])
+                     label=f"{plotting.LABELS[scheme]}{suffix} (eval)")  # fmt: skip
+    plotting.finish_axes(ax_c, "environment steps", "mean LQR cost per cycle", logy=True)
+    _band(ax_r, rows, "episode_return", "PPO episode return (mean ± 95% CI)")
+    plotting.finish_axes(ax_r, "environment steps",
+                         "episode return $\\sum_t (-c_t)$ (≤ 40 cycles)")  # fmt: skip
+    fig.suptitle(title, fontsize=10)
+    plotting.save(fig, path)
 
+
+def print_summary(rows: list[dict], final: dict[str, dict], b: dict[str, Any]) -> None:
     print(f"{DESCRIPTION}: per update, mean over {b['seeds']} seed(s) ± 95% CI")
     print(f"{'update':>7}{'env steps':>11}{'train cost':>22}{'episode return':>24}")
     step = max(1, len(rows) // 12)
@@ -127,17 +90,53 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         ret = f"{r['episode_return_mean']:.4g} ± {r['episode_return_ci95']:.2g}"
         print(f"{r['update']:>7}{r['env_steps']:>11}{cost:>22}{ret:>24}")
     print(f"final evaluation, {b['episodes']} episodes (same draws):")
-    for scheme, res in final.items():
-        div = f" ({res['diverged']:.1%} div)" if res["diverged"] > 0 else ""
-        print(f"  {scheme:<14}{res['cost_mean']:.4g} ± {res['cost_ci95']:.2g}{div}")
-    run = common.run_info(args, started, load_start)
+    print(tables.final_table(final))
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    setup.configure_cpu()
+    clock = setup.RunClock()
+    args = setup.parse_args(DESCRIPTION, argv)
+    out = setup.out_dir(args, NAME)
+    b = budgets.budget(args.quick)
+    config = budgets.ppo_config(args.quick)
+    scenario = SPEC.grid(args.quick).scenario({"B_max": B_MAX})
+    keys = jax.random.split(jax.random.key(args.seed), b["seeds"])
+    t0 = time.perf_counter()
+    states, metrics = agents.train_many(keys, scenario, config)
+    metrics = jax.device_get(metrics)
+    train_seconds = time.perf_counter() - t0
+    rows = curve_rows(metrics)
+
+    # Final deterministic agents and the baselines, on the same evaluation draws.
+    t0 = time.perf_counter()
+    eval_key = jax.random.PRNGKey(args.seed)
+    seeds = [
+        evaluate(scenario, agents.as_scheme(agents.select_agent(states, i), config), eval_key,
+                 episodes=b["episodes"], name=f"drl_seed{i}")
+        for i in range(b["seeds"])
+    ]  # fmt: skip
+    drl = pooled("drl", seeds)
+    base = sweeps.figure_sweep(args, out, SPEC)
+    eval_seconds = time.perf_counter() - t0
+    final = {"drl": drl.to_dict(), **{a.scheme: a.to_dict() for a in seeds}}
+    for r in base.rows:
+        final[r["scheme"]] = {k: r[k] for k in ("cost_mean", "cost_ci95", "diverged")}
+
+    paths = setup.output_paths(out, NAME)
+    write_csv(rows, paths["csv"])
+    draw(rows, final, paths["png"],
+         f"{DESCRIPTION}: {b['seeds']} seed(s) × {b['total_steps']:,} steps, "
+         f"{config.batch_size} steps per update; eval {b['episodes']} episodes")  # fmt: skip
+    print_summary(rows, final, b)
+    run = clock.info(args.quick, b)
     payload_config = {"ppo": dataclasses.asdict(config), "seeds": b["seeds"],
                       "train_seed": args.seed, "eval_seed": args.seed,
                       "train_seconds": train_seconds, "eval_seconds": eval_seconds,
-                      "baseline_sweep": common.sweep_config(base, SPEC), **run}  # fmt: skip
-    common.write_json(paths["json"], {"figure": NAME, "config": payload_config,
-                                      "final_evaluation": final,
-                                      "scenario": scenario.to_dict()})  # fmt: skip
+                      "baseline_sweep": sweeps.sweep_config(base, SPEC), **run}  # fmt: skip
+    setup.write_json(paths["json"], {"figure": NAME, "config": payload_config,
+                                     "final_evaluation": final,
+                                     "scenario": scenario.to_dict()})  # fmt: skip
     print(f"wrote {out}/{NAME}.{{csv,png,json}} in {run['wall_seconds']:.1f} s "
           f"(training {train_seconds:.1f} s)")  # fmt: skip
     return {"rows": rows, "final": final, **paths}

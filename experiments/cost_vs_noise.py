@@ -6,9 +6,8 @@
 σ_w² ∈ {0.01, 0.1, 0.5, 1, 2, 5, 10}, the same for every sensor (axis `sigma_w2`; 0.1 is
 the default; --quick: {0.1, 2}) at B_max = 50 kHz; schemes as cost_vs_bmax; log x.
 The range is wide on purpose: at 50 kHz the quantisation noise of the coded readings
-dominates, and measured with the baselines (1000 episodes) 0.01 → 0.5 moves the cost of
-equal only from 5.6 to 6.4, while 0.5 → 10 takes it to 18.6 (communication: 8.8 → 34,
-25% diverged; sensing 4.2 → 7.5).
+dominates, so small σ_w² barely move the cost and the baselines only separate at the
+high end (measured costs: README "Results").
 Writes cost_vs_noise.{csv,png,json} to DIR (runs/cost_vs_noise).
 """
 
@@ -17,13 +16,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from experiments import common
+from experiments import figures, setup, sweeps
 
 NAME = "cost_vs_noise"
 SIGMA_W2 = (0.01, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0)
 QUICK_SIGMA_W2 = (0.1, 2.0)
-SPEC = common.SweepSpec(axes={"sigma_w2": SIGMA_W2}, quick={"sigma_w2": QUICK_SIGMA_W2})
-FIGURE = common.CostFigure(
+SPEC = sweeps.SweepSpec(axes={"sigma_w2": SIGMA_W2}, quick={"sigma_w2": QUICK_SIGMA_W2})
+FIGURE = figures.CostFigure(
     name=NAME,
     description="LQR cost vs sensing-noise variance (B_max 50 kHz)",
     spec=SPEC,
@@ -35,7 +34,8 @@ FIGURE = common.CostFigure(
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    return common.run_cost_figure(FIGURE, argv)
+    setup.configure_cpu()
+    return figures.run_cost_figure(FIGURE, argv)
 
 
 if __name__ == "__main__":

@@ -3,13 +3,11 @@
     python -m experiments.k10 [--quick] [--out DIR] [--seed 0]
 
 System `k10` (K = n = m = 10, Φ with N(0, 1) entries scaled to spectral radius 1.1,
-Γ = C = V = I; see sc3jax.scenario.paper_scenario), B_max ∈ {10, 20, 30, 50, 75, 100,
-150, 200} kHz (--quick: {20, 100}); schemes as cost_vs_bmax, log y. Measured with the
-baselines (1000 episodes at ≥ 50 kHz, 200 below): this system (spectral radius 1.1,
-V = I) is easier than the four-sensor one, no baseline diverges even at 10 kHz, and the
-schemes differ most at 10-50 kHz (equal / greedy = 3.5 at 10 kHz, 1.23 at 50 kHz, 1.11
-at 200 kHz); communication beats sensing up to ~40 kHz, sensing wins above.
-Writes k10.{csv,png,json} to DIR (runs/k10).
+Γ = C = V = I; see sc3jax.loop.scenario.paper_scenario), B_max ∈ {10, 20, 30, 50, 75,
+100, 150, 200} kHz (--quick: {20, 100}); schemes as cost_vs_bmax, log y. The range
+reaches down to 10 kHz because this system (spectral radius 1.1, V = I) is easier than
+the four-sensor one: the schemes differ most at the low end (measured costs: README
+"Results"). Writes k10.{csv,png,json} to DIR (runs/k10).
 """
 
 from __future__ import annotations
@@ -17,25 +15,23 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from experiments import common
+from experiments import figures, setup, sweeps
 
 NAME = "k10"
 B_MAX = tuple(k * 1e3 for k in (10, 20, 30, 50, 75, 100, 150, 200))
 QUICK_B_MAX = (20e3, 100e3)
-SPEC = common.SweepSpec(axes={"B_max": B_MAX}, quick={"B_max": QUICK_B_MAX}, system="k10")
-FIGURE = common.CostFigure(
+SPEC = sweeps.SweepSpec(axes={"B_max": B_MAX}, quick={"B_max": QUICK_B_MAX}, system="k10")
+FIGURE = figures.CostFigure(
     name=NAME,
     description="LQR cost vs bandwidth budget, K = n = 10",
     spec=SPEC,
-    x="B_max",
-    xlabel="bandwidth budget $B_{max}$ (kHz)",
-    x_transform=lambda v: v / 1e3,
-    table_label="B_max kHz",
+    **figures.B_MAX_AXIS,
 )
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    return common.run_cost_figure(FIGURE, argv)
+    setup.configure_cpu()
+    return figures.run_cost_figure(FIGURE, argv)
 
 
 if __name__ == "__main__":

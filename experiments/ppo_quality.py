@@ -1,31 +1,30 @@
-"""Quality check of the PPO agent (SPEC §4): train at the paper settings, then compare the
+"""Quality check of the PPO agent (model §4): train at the paper settings, then compare the
 deterministic policy's mean per-cycle cost with equal allocation.
 
     python -m experiments.ppo_quality [--B-max 50e3] [--seeds 0 1] [--reward sampled]
         [--reward-scale 1.0] [--normalize-obs] [--network three_path] [--total-steps 400000]
 
 Evaluation: `--episodes` (1000) episodes × the horizon (40) cycles, env.reset + lax.scan
-of env.step with the mean action, no early termination; every scheme sees the same keys.
+of wrappers.step with the mean action, no early termination; every scheme sees the same keys.
 """
 
 from __future__ import annotations
 
-import os
+import argparse
+import time
+from collections.abc import Sequence
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import argparse  # noqa: E402
-import time  # noqa: E402
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from sc3jax import env, ppo  # noqa: E402
-from sc3jax import scenario as sc  # noqa: E402
+from experiments import setup
+from sc3jax import Scenario, agents, env, paper_scenario, wrappers
+from sc3jax.agents import ppo
+from sc3jax.loop.reward import REWARDS
 
 
-def evaluate(actor, scenario: sc.Scenario, key: jax.Array, episodes: int) -> dict[str, float]:
+def evaluate(actor, scenario: Scenario, key: jax.Array, episodes: int) -> dict[str, float]:
     """Mean per-cycle cost (and its 95% CI half-width, and the diverged fraction) of
     `actor(obs) -> action` over `episodes` full-horizon episodes."""
 
@@ -35,7 +34,7 @@ def evaluate(actor, scenario: sc.Scenario, key: jax.Array, episodes: int) -> dic
 
         def body(c, kk):
             state, obs = c
-            state, obs, _, _, info = env.step(kk, state, actor(obs), scenario)
+            state, obs, _, _, info = wrappers.step(kk, state, actor(obs), scenario)
             return (state, obs), info["cost"]
 
         (state, _), costs = jax.lax.scan(body, (state, obs), jax.random.split(k1, scenario.horizon))
@@ -50,11 +49,12 @@ def evaluate(actor, scenario: sc.Scenario, key: jax.Array, episodes: int) -> dic
     }
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
+    setup.configure_cpu(sharded=False)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--B-max", type=float, default=50e3)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
-    p.add_argument("--reward", default="sampled", choices=ppo.REWARDS)
+    p.add_argument("--reward", default="sampled", choices=REWARDS)
     p.add_argument("--reward-scale", type=float, default=1.0)
     p.add_argument("--normalize-obs", action="store_true")
     p.add_argument("--network", default="three_path")
@@ -64,9 +64,9 @@ def main() -> None:
     p.add_argument("--minibatch-size", type=int, default=256)
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--episodes", type=int, default=1000)
-    args = p.parse_args()
+    args = p.parse_args(argv)
 
-    scenario = sc.paper_scenario(B_max=args.B_max)
+    scenario = paper_scenario(B_max=args.B_max)
     config = ppo.PPOConfig(
         total_steps=args.total_steps,
         num_envs=args.num_envs,
@@ -84,13 +84,13 @@ def main() -> None:
     print(f"     equal: cost {r['cost']:.3f} ± {r['ci95']:.3f}  diverged {r['diverged']:.3f}")
     keys = jax.vmap(jax.random.key)(jnp.asarray(args.seeds))
     t0 = time.time()
-    states, metrics = ppo.train_many(keys, scenario, config)
+    states, metrics = agents.train_many(keys, scenario, config)
     jax.block_until_ready(metrics)
     print(f"trained {len(args.seeds)} seed(s) in {time.time() - t0:.1f} s; {config}")
     for i, seed in enumerate(args.seeds):
-        state = jax.tree.map(lambda x, i=i: x[i], states)
+        state = agents.select_agent(states, i)
         m = {k: np.asarray(v[i]) for k, v in metrics.items()}
-        r = evaluate(ppo.make_actor(state, config), scenario, eval_key, args.episodes)
+        r = evaluate(agents.make_actor(state, config), scenario, eval_key, args.episodes)
         n = len(m["cost"])
         q = max(n // 10, 1)
         print(

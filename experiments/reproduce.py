@@ -1,4 +1,4 @@
-"""Run every figure script of SPEC §5 in one Python process (compiled programs are shared
+"""Run every figure script of model §5 in one Python process (compiled programs are shared
 between scripts with the same shapes; in quick mode that is nearly all of them).
 
     python -m experiments.reproduce [--quick] [--root DIR] [--only NAME ...]
@@ -19,7 +19,7 @@ import time
 import traceback
 from collections.abc import Sequence
 
-from experiments import common  # noqa: F401  (sets XLA_FLAGS before JAX starts)
+from experiments import setup
 
 FIGURES = ("convergence", "cost_vs_bmax", "state_input_cost", "throughput", "cost_vs_T",
            "cost_vs_power", "cost_vs_noise", "k10", "allocation_vs_gain",
@@ -29,6 +29,7 @@ OTHER_FIGURES = ("scheduling", "algorithms")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    setup.configure_cpu()  # before the first figure computes (each figure's main repeats it)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="tiny budgets (smoke run)")
     p.add_argument("--root", default=None, help="output root (default runs or runs/quick)")

@@ -1,4 +1,5 @@
-"""Figure: bandwidth allocation vs transmission scheduling (SPEC §3 `drl`, `scheduling`).
+"""Figure: bandwidth allocation vs transmission scheduling (model §3.6 `drl`, §3.7
+`scheduling`).
 
 Mean per-cycle cost over B_max ∈ {20, 30, 40, 50, 60, 80, 100} kHz of the PPO
 allocation agent (`drl`: Gaussian action → paper eq. B_k), the PPO scheduling agent
@@ -7,10 +8,10 @@ equal allocation, all evaluated on the same draws.
 
     python -m experiments.scheduling [--quick] [--out DIR] [--seed 0] [--preset tuned]
 
-Full mode: 3 training seeds per point, 4e5 steps each (SPEC §4), 1000 evaluation
+Full mode: 3 training seeds per point, 4e5 steps each (model §4), 1000 evaluation
 episodes; both agents use the "tuned" PPO preset, as the `drl` of every cost figure
-(--preset paper: SPEC §4's hyperparameters exactly). --quick: 2 points, 512 steps,
-1 seed, 16 episodes (a smoke run).
+(--preset paper: model §4's hyperparameters exactly). --quick: 2 points, the figure
+scripts' quick budget (`budgets.budget`: 512 steps, 1 seed, 16 episodes; a smoke run).
 Writes scheduling.csv, scheduling.png and scheduling.json to DIR (runs/scheduling).
 """
 
@@ -23,8 +24,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from experiments import common
-from sc3jax import ppo, sweep
+from experiments import budgets, plotting, setup
+from sc3jax.agents import ppo
+from sc3jax.evaluation import sweep
 
 NAME = "scheduling"
 B_MAX_KHZ = (20, 30, 40, 50, 60, 80, 100)
@@ -32,37 +34,33 @@ QUICK_B_MAX_KHZ = (40, 80)
 SCHEMES = ("drl", "scheduling", "equal")
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="tiny budgets (CI smoke run)")
-    p.add_argument("--out", default=None, help="output directory (default runs/scheduling)")
-    p.add_argument("--seed", type=int, default=0, help="evaluation / training seed")
+def _add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="tuned", choices=sorted(ppo.PRESETS),
                    help="PPO preset shared by both agents (ppo.PRESETS)")  # fmt: skip
     p.add_argument("--B-max-khz", type=float, nargs="+", default=None,
                    help="override the B_max grid (kHz)")  # fmt: skip
     p.add_argument("--seeds", type=int, default=None, help="override the training seeds")
     p.add_argument("--total-steps", type=int, default=None, help="override the PPO budget")
-    return p.parse_args(argv)
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The common options (`setup.parse_args`; the chunk size defaults to the whole grid,
+    at most 8 points) and the options of this figure."""
+    return setup.parse_args(__doc__.splitlines()[0], argv, _add_options)
 
 
 def settings(args: argparse.Namespace) -> dict[str, Any]:
     """Grid, budgets and the two PPO configs (same hyperparameters, different action)."""
-    if args.quick:
-        budget = {"total_steps": 512, "num_steps": 256, "minibatch_size": 128, "epochs": 2,
-                  "seeds": 1, "episodes": 16}  # fmt: skip
-        khz = QUICK_B_MAX_KHZ
-    else:
-        budget = {"total_steps": 400_000, "num_steps": 2048, "seeds": 3, "episodes": 1000}
-        khz = B_MAX_KHZ
+    b = budgets.budget(args.quick)
+    budget = {k: b[k] for k in (*budgets.PPO_FIELDS, "seeds", "episodes")}
+    khz = QUICK_B_MAX_KHZ if args.quick else B_MAX_KHZ
     if args.B_max_khz:
         khz = tuple(args.B_max_khz)
     if args.seeds is not None:
         budget["seeds"] = args.seeds
     if args.total_steps is not None:
         budget["total_steps"] = args.total_steps
-    fields = {k: v for k, v in budget.items() if k not in ("seeds", "episodes")}
-    base = ppo.PPOConfig(**{**ppo.PRESETS[args.preset], **fields})
+    base = budgets.ppo_config(args.quick, args.preset, total_steps=budget["total_steps"])
     if not args.quick:
         base = dataclasses.replace(base, progress_every=max(1, base.num_updates // 10))
     return {
@@ -80,22 +78,32 @@ def _config_tag(config: ppo.PPOConfig) -> str:
     return hashlib.sha256(repr(config).encode()).hexdigest()[:10]
 
 
+def cost_table(rows: list[dict]) -> dict[str, dict[str, Any]]:
+    """B_max (kHz) -> scheme -> {cost, ci95, diverged} (None where not run)."""
+    table = {f"{r['B_max_khz']:g}": {s: None for s in SCHEMES} for r in rows}
+    for r in rows:
+        table[f"{r['B_max_khz']:g}"][r["scheme"]] = {
+            "cost": r["cost_mean"], "ci95": r["cost_ci95"], "diverged": r["diverged"],
+        }  # fmt: skip
+    return table
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    out = common.out_dir(args, NAME)
+    out = setup.out_dir(args, NAME)
     cfg = settings(args)
     budget = cfg["budget"]
     grid = sweep.Grid(axes={"B_max": tuple(k * 1e3 for k in cfg["B_max_khz"])})
+    chunk_size = args.chunk_size or min(8, len(grid.points()))  # no padded (wasted) agents
     rows: list[dict] = []
     timings: dict[str, float] = {}
     for name, config in cfg["configs"].items():
         runner = sweep.drl_runner(config, seeds=budget["seeds"], episodes=budget["episodes"],
                                   train_seed=args.seed, name=name)  # fmt: skip
         schemes = ("drl", "equal") if name == "drl" else ("drl",)
-        with common.Timer() as t:
+        with setup.Timer() as t:
             rows += sweep.run_sweep(
                 grid, schemes, out / f"sweep_{name}_{_config_tag(config)}", seed=args.seed,
-                episodes=budget["episodes"], drl=runner, progress=False,
-                chunk_size=min(8, len(grid.points())),  # no padded (wasted) agents
+                episodes=budget["episodes"], drl=runner, progress=False, chunk_size=chunk_size,
             )  # fmt: skip
         timings[name] = t.seconds
         print(f"[{NAME}] {name}: {t.seconds:.1f} s", flush=True)
@@ -103,20 +111,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         row["B_max_khz"] = float(row["B_max"]) / 1e3
     sweep.write_csv(rows, out / f"{NAME}.csv")
     main_rows = [r for r in rows if r["scheme"] in SCHEMES]
-    common.plot_lines(
+    plotting.plot_lines(
         main_rows, "B_max_khz", "cost_mean", out / f"{NAME}.png",
         xlabel="Bandwidth budget $B_{max}$ (kHz)", ylabel="Mean per-cycle cost",
         title="Bandwidth allocation vs transmission scheduling\n"
         f"({budget['episodes']} episodes; {budget['seeds']} seed(s) × "
         f"{budget['total_steps']:,} steps, preset {args.preset})", logy=True,
     )  # fmt: skip
-    table = {
-        f"{r['B_max_khz']:g}": {s: None for s in SCHEMES} for r in main_rows
-    }  # B_max (kHz) -> scheme -> cost
-    for r in main_rows:
-        table[f"{r['B_max_khz']:g}"][r["scheme"]] = {
-            "cost": r["cost_mean"], "ci95": r["cost_ci95"], "diverged": r["diverged"],
-        }  # fmt: skip
+    table = cost_table(main_rows)
     payload = {
         "figure": NAME,
         "quick": args.quick,
@@ -129,7 +131,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "cost": table,
         "rows": rows,
     }
-    common.write_json(out / f"{NAME}.json", payload)
+    setup.write_json(out / f"{NAME}.json", payload)
     for khz, entry in table.items():
         text = "  ".join(
             f"{s} {e['cost']:.4g}±{e['ci95']:.2g}" for s, e in entry.items() if e is not None
@@ -140,6 +142,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    setup.configure_cpu()
     return run(parse_args(argv))
 
 

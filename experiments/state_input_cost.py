@@ -17,33 +17,33 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib.pyplot as plt
-
-from experiments import common, cost_vs_bmax
+from experiments import cost_vs_bmax, figures, plotting, setup
 
 NAME = "state_input_cost"
-SPEC = cost_vs_bmax.SPEC  # the same sweep (its chunks are reused)
+SOURCE = cost_vs_bmax.FIGURE  # the same sweep (its chunks are reused)
+SPEC = SOURCE.spec
 DESCRIPTION = "State and input cost vs bandwidth budget"
 
 
 def draw(rows: list[dict], path: Path, b: dict[str, Any]) -> None:
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, axes = plotting.new_figure(plotting.TWO_PANELS, ncols=2)
     for ax, metric, label in (
         (axes[0], "state_cost", "average state cost $x^T Q x$ per cycle"),
         (axes[1], "input_cost", "average input cost $u^T R u$ per cycle"),
     ):
-        common.draw_lines(ax, rows, "B_max", metric, x_transform=cost_vs_bmax.FIGURE.x_transform,
-                          err=None)  # fmt: skip
-        common.finish_axes(ax, cost_vs_bmax.FIGURE.xlabel, label, logy=True)
-    fig.suptitle(f"{DESCRIPTION} ({b['episodes']} episodes, DRL: {b['seeds']} seed(s) × "
-                 f"{b['total_steps']:,} steps; no CI: total-cost CI in cost_vs_bmax)",
-                 fontsize=10)  # fmt: skip
-    common.save(fig, path)
+        plotting.draw_lines(ax, rows, SOURCE.x, metric, x_transform=SOURCE.x_transform, err=None)
+        plotting.finish_axes(ax, SOURCE.xlabel, label, logy=True)
+    fig.suptitle(f"{DESCRIPTION} ({figures.budget_note(b)}; no CI: total-cost CI in "
+                 "cost_vs_bmax)", fontsize=10)  # fmt: skip
+    plotting.save(fig, path)
+
+
+FIGURE = figures.DerivedFigure(NAME, DESCRIPTION, SOURCE, ("state_cost", "input_cost"), draw)
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    return cost_vs_bmax.run_derived_figure(NAME, DESCRIPTION, ("state_cost", "input_cost"),
-                                           draw, argv)  # fmt: skip
+    setup.configure_cpu()
+    return figures.run_derived_figure(FIGURE, argv)
 
 
 if __name__ == "__main__":

@@ -15,23 +15,27 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from experiments import common, cost_vs_bmax
+from experiments import cost_vs_bmax, figures, plotting, setup
 
 NAME = "throughput"
-SPEC = cost_vs_bmax.SPEC  # the same sweep (its chunks are reused)
+SOURCE = cost_vs_bmax.FIGURE  # the same sweep (its chunks are reused)
+SPEC = SOURCE.spec
 DESCRIPTION = "Sum throughput vs bandwidth budget"
 
 
 def draw(rows: list[dict], path: Path, b: dict[str, Any]) -> None:
-    common.plot_lines(rows, "B_max", "throughput", path, xlabel=cost_vs_bmax.FIGURE.xlabel,
-                      ylabel="average sum throughput Σ_k D_k (bits per cycle)",
-                      title=f"{DESCRIPTION} ({b['episodes']} episodes, DRL: {b['seeds']} "
-                            f"seed(s) × {b['total_steps']:,} steps)",
-                      x_transform=cost_vs_bmax.FIGURE.x_transform, err=None)  # fmt: skip
+    plotting.plot_lines(rows, SOURCE.x, "throughput", path, xlabel=SOURCE.xlabel,
+                        ylabel="average sum throughput Σ_k D_k (bits per cycle)",
+                        title=f"{DESCRIPTION} ({figures.budget_note(b)})",
+                        x_transform=SOURCE.x_transform, err=None)  # fmt: skip
+
+
+FIGURE = figures.DerivedFigure(NAME, DESCRIPTION, SOURCE, ("throughput",), draw)
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    return cost_vs_bmax.run_derived_figure(NAME, DESCRIPTION, ("throughput",), draw, argv)
+    setup.configure_cpu()
+    return figures.run_derived_figure(FIGURE, argv)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,14 @@
-"""Figure scripts (experiments/*.py): each runs in quick mode, in process, and writes a CSV
-with the expected columns and no NaN metric, a PNG and a JSON.
+"""Experiment scripts (experiments/*.py): quick modes, output files and CSV columns.
 
-All scripts share one output root, so state_input_cost and throughput read the
-cost_vs_bmax sweep, and one process, so the quick-mode compilations (same PPO config,
-episodes and chunk shapes everywhere) are reused from script to script.
+The default run keeps only what is cheap: the helpers, a check that importing the
+scripts has no side effects, and one representative figure (cost_vs_bmax's quick grid
+with one baseline, so nothing trains) with the CSV-column / no-NaN checks. Every
+figure script's full quick mode, the sweep reuse, convergence, scheduling, algorithms
+and the benchmarks are `slow` (`make test-all`).
+
+The scripts run in this process, in one shared output root (state_input_cost and
+throughput read the cost_vs_bmax sweep), so the quick-mode compilations (same PPO
+config, episodes and chunk shapes everywhere) are reused from script to script.
 """
 
 from __future__ import annotations
@@ -12,19 +17,42 @@ import csv
 import importlib
 import json
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
+import jax
 import pytest
 
-from experiments import common
+from experiments import budgets, setup, sweeps, tables
 
-SCRIPTS = ("cost_vs_bmax", "state_input_cost", "throughput", "cost_vs_T", "cost_vs_power",
-           "cost_vs_noise", "allocation_vs_gain", "allocation_vs_phi", "k10",
-           "convergence")  # fmt: skip
+FIGURES = ("cost_vs_bmax", "state_input_cost", "throughput", "cost_vs_T", "cost_vs_power",
+           "cost_vs_noise", "allocation_vs_gain", "allocation_vs_phi", "k10")  # fmt: skip
 #: Grid axis of each sweep script's CSV (convergence has its own columns).
 AXES = {"cost_vs_bmax": ["B_max"], "state_input_cost": ["B_max"], "throughput": ["B_max"],
         "cost_vs_T": ["T"], "cost_vs_power": ["p_dbw"], "cost_vs_noise": ["sigma_w2"],
         "allocation_vs_gain": ["system", "g0"], "allocation_vs_phi": ["Phi00"],
         "k10": ["B_max"]}  # fmt: skip
+#: Every module of experiments/ (importing any of them must not touch JAX or XLA_FLAGS).
+MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGURES,
+           "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
+           "bench_online", "ppo_quality", "brax_compare")  # fmt: skip
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _keep_environment():
+    """The scripts' `main` edits XLA_FLAGS (`setup.configure_cpu`; bench_online also
+    JAX_PLATFORMS): start JAX's backend first, with the suite's flags, so this process
+    keeps its device count, and restore both variables afterwards (later subprocesses)."""
+    jax.devices()
+    saved = {k: os.environ.get(k) for k in ("XLA_FLAGS", "JAX_PLATFORMS")}
+    yield
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 @pytest.fixture(scope="module")
@@ -33,15 +61,15 @@ def root(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def runs(root):
-    """Run every script once (in SCRIPTS order: cost_vs_bmax before its readers)."""
+def runs():
+    """name -> main()'s result, each script run once per module."""
     return {}
 
 
-def _run(runs: dict, root, name: str) -> dict:
+def _run(runs: dict, root: Path, name: str, *extra: str) -> dict:
     if name not in runs:
         module = importlib.import_module(f"experiments.{name}")
-        runs[name] = module.main(["--quick", "--quiet", "--out", str(root / name)])
+        runs[name] = module.main(["--quick", "--quiet", "--out", str(root / name), *extra])
     return runs[name]
 
 
@@ -50,41 +78,90 @@ def _read_csv(path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
-def _check_files(root, name: str) -> list[dict]:
+def _check_files(out: Path, name: str) -> list[dict]:
     for ext in ("csv", "png", "json"):
-        assert (root / name / f"{name}.{ext}").stat().st_size > 0, ext
-    payload = json.loads((root / name / f"{name}.json").read_text())
+        assert (out / f"{name}.{ext}").stat().st_size > 0, ext
+    payload = json.loads((out / f"{name}.json").read_text())
     assert payload["config"]["quick"] is True
     assert "Phi" in payload["scenario"] and "B_max" in payload["scenario"]
-    return _read_csv(root / name / f"{name}.csv")
+    return _read_csv(out / f"{name}.csv")
 
 
-@pytest.mark.parametrize("name", [s for s in SCRIPTS if s != "convergence"])
-def test_sweep_script(runs, root, name):
-    result = _run(runs, root, name)
-    rows = _check_files(root, name)
-    assert len(rows) == len(result["rows"])
-    columns = set(rows[0])
-    module = importlib.import_module(f"experiments.{name}")
-    spec = getattr(module, "SPEC", None) or module.FIGURE.spec
+def _check_sweep_rows(rows: list[dict], axes: list[str], spec: sweeps.SweepSpec) -> None:
+    """Columns, schemes, quick-grid size, no NaN metric, shares ≤ 1 (but `full`)."""
     K = spec.base_scenario().num_sensors
-    expected = {*AXES[name], "scheme", "seeds", *common.METRICS,
-                *(f"share_{k}" for k in range(K))}  # fmt: skip
-    assert expected <= columns, expected - columns
-    schemes = {r["scheme"] for r in rows}
-    assert set(spec.schemes) <= schemes
-    points = {tuple(r[a] for a in AXES[name]) for r in rows}
+    shares = [f"share_{k}" for k in range(K)]
+    expected = {*axes, "scheme", "seeds", *sweeps.METRICS, *shares}
+    assert expected <= set(rows[0]), expected - set(rows[0])
+    assert set(spec.schemes) <= {r["scheme"] for r in rows}
+    points = {tuple(r[a] for a in axes) for r in rows}
     assert 1 < len(points) <= 4  # quick grids: at most 2 values per axis
     for r in rows:
-        for m in (*common.METRICS, *(f"share_{k}" for k in range(K))):
+        for m in (*sweeps.METRICS, *shares):
             assert not math.isnan(float(r[m])), (m, r)
-        shares = sum(float(r[f"share_{k}"]) for k in range(K))
         if r["scheme"] != "full":
-            assert shares <= 1 + 1e-4
+            assert sum(float(r[s]) for s in shares) <= 1 + 1e-4
+
+
+# --------------------------------------------------------------------------- default run
+
+
+def test_parse_args_takes_argv():
+    args = setup.parse_args("x", ["--quick", "--out", "somewhere", "--seed", "3"])
+    assert args.quick and args.out == "somewhere" and args.seed == 3
+
+
+def test_t_ci95():
+    assert tables.t_ci95([1.0]) == 0.0
+    assert tables.t_ci95([1.0, 3.0]) == pytest.approx(12.706 * math.sqrt(2) / math.sqrt(2))
+
+
+def test_imports_have_no_side_effects():
+    """Importing every script leaves XLA_FLAGS, JAX's backends and matplotlib alone."""
+    code = (
+        "import importlib, os, sys\n"
+        f"for m in {MODULES!r}: importlib.import_module('experiments.' + m)\n"
+        "from jax._src import xla_bridge\n"
+        "assert not xla_bridge._backends, 'a JAX backend started at import'\n"
+        "assert 'XLA_FLAGS' not in os.environ, os.environ['XLA_FLAGS']\n"
+        "assert 'matplotlib.pyplot' not in sys.modules\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    repo = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=repo, env=env, timeout=300)
+
+
+def test_quick_figure_baselines(tmp_path):
+    """cost_vs_bmax's quick grid with one baseline (no training): CSV, PNG, JSON."""
+    schemes = ("equal",)
+    out = tmp_path / "cost_vs_bmax"
+    module = importlib.import_module("experiments.cost_vs_bmax")
+    argv = ["--quick", "--quiet", "--schemes", *schemes, "--out", str(out)]
+    result = module.main(argv)
+    rows = _check_files(out, "cost_vs_bmax")
+    assert len(rows) == len(result["rows"]) == 2 * len(schemes)
+    spec = sweeps.SweepSpec(axes={}, quick={}, schemes=schemes)
+    _check_sweep_rows(rows, ["B_max"], spec)
+    config = json.loads((out / "cost_vs_bmax.json").read_text())["config"]
+    assert config["schemes"] == list(schemes) and config["ppo"] is None
+
+
+# --------------------------------------------------------------------------- slow: quick modes
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", FIGURES)
+def test_figure_script(runs, root, name):
+    result = _run(runs, root, name)
+    rows = _check_files(root / name, name)
+    assert len(rows) == len(result["rows"])
+    module = importlib.import_module(f"experiments.{name}")
+    _check_sweep_rows(rows, AXES[name], module.SPEC)
     if name.startswith("allocation"):
         assert all(r["share_0_ci95"] != "" for r in rows if r["scheme"] == "drl")
 
 
+@pytest.mark.slow
 def test_reuse_of_cost_vs_bmax_sweep(runs, root):
     for name in ("cost_vs_bmax", "state_input_cost", "throughput"):
         _run(runs, root, name)
@@ -97,10 +174,11 @@ def test_reuse_of_cost_vs_bmax_sweep(runs, root):
         )
 
 
+@pytest.mark.slow
 def test_convergence(runs, root):
     result = _run(runs, root, "convergence")
-    rows = _check_files(root, "convergence")
-    b = common.budget(quick=True)
+    rows = _check_files(root / "convergence", "convergence")
+    b = budgets.budget(quick=True)
     assert len(rows) == b["total_steps"] // b["num_steps"]
     assert [int(r["env_steps"]) for r in rows] == [
         b["num_steps"] * (u + 1) for u in range(len(rows))
@@ -111,11 +189,37 @@ def test_convergence(runs, root):
     assert {"drl", "equal", "sensing", "communication", "greedy"} <= set(result["final"])
 
 
-def test_parse_args_takes_argv():
-    args = common.parse_args("x", ["--quick", "--out", "somewhere", "--seed", "3"])
-    assert args.quick and args.out == "somewhere" and args.seed == 3
+@pytest.mark.slow
+def test_scheduling(runs, root):
+    payload = _run(runs, root, "scheduling")
+    rows = _read_csv(root / "scheduling" / "scheduling.csv")
+    assert {r["scheme"] for r in rows} >= {"drl", "scheduling", "equal"}
+    assert len(payload["cost"]) == 2  # the quick grid's two B_max values
+    for r in rows:
+        for m in sweeps.METRICS:
+            assert not math.isnan(float(r[m])), (m, r)
+    assert (root / "scheduling" / "scheduling.png").stat().st_size > 0
 
 
-def test_t_ci95():
-    assert common.t_ci95([1.0]) == 0.0
-    assert common.t_ci95([1.0, 3.0]) == pytest.approx(12.706 * math.sqrt(2) / math.sqrt(2))
+@pytest.mark.slow
+def test_algorithms(runs, root):
+    payload = _run(runs, root, "algorithms")
+    rows = _read_csv(root / "algorithms" / "algorithms.csv")
+    assert {r["algorithm"] for r in rows} == {"ppo", "sac", "td3"}
+    evals = [r for r in rows if r["env_steps"] == "eval"]
+    assert len(evals) == 3 and all(math.isfinite(float(r["cost"])) for r in evals)
+    assert [e["scheme"] for e in payload["evaluation"]] == ["equal", "ppo_seed0", "sac_seed0",
+                                                           "td3_seed0"]  # fmt: skip
+    assert (root / "algorithms" / "algorithms.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_benchmarks_run(capsys):
+    """bench_online and ppo_quality at tiny sizes (smoke: they run and print)."""
+    importlib.import_module("experiments.bench_online").main(["--cycles", "200", "--repeats", "1"])
+    importlib.import_module("experiments.ppo_quality").main(
+        ["--total-steps", "256", "--num-steps", "256", "--minibatch-size", "128",
+         "--episodes", "4"]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    assert "µs/cycle" in out and "equal: cost" in out and "seed 0: eval cost" in out

@@ -1,0 +1,66 @@
+"""Training and evaluation budgets of the experiments, and the agent configs they train.
+
+Full mode is the paper's (3 seeds × 4e5 PPO steps, 1000 evaluation episodes); quick
+mode is a smoke run whose static shapes (PPO config, episodes, chunk size) are the same
+for every figure script, so that in one Python process the compiled programs are reused
+from script to script (experiments/reproduce.py, tests/test_experiments.py).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sc3jax.agents import ppo, sac, td3
+
+#: The budget's keys that are PPOConfig fields.
+PPO_FIELDS = ("total_steps", "num_steps", "minibatch_size", "epochs")
+
+
+def budget(quick: bool) -> dict[str, Any]:
+    """Budgets of the figure scripts: the paper's in full mode, tiny with --quick.
+
+    `chunk_size` 4 in full mode trains 4 points x 3 seeds = 12 agents per program, i.e.
+    6 per core on 2 cores: about the cheapest per agent-update on CPU (a single agent
+    per program costs more per update; README "Results" has the timings).
+    """
+    if quick:
+        return {"total_steps": 512, "num_steps": 256, "minibatch_size": 128, "epochs": 2,
+                "seeds": 1, "episodes": 16, "chunk_size": 2}  # fmt: skip
+    return {"total_steps": 400_000, "num_steps": 2048, "minibatch_size": 256, "epochs": 10,
+            "seeds": 3, "episodes": 1000, "chunk_size": 4}  # fmt: skip
+
+
+def ppo_config(quick: bool, preset: str = "tuned", **fields: Any) -> ppo.PPOConfig:
+    """The `drl` agent of the figures: PPO preset `preset` ("tuned": expected-cost reward,
+    reward scale 0.1, observation normalisation on the paper's hyperparameters) with the
+    budget's steps and batches, then `fields`."""
+    b = budget(quick)
+    return ppo.PPOConfig(**{**ppo.PRESETS[preset], **{k: b[k] for k in PPO_FIELDS}, **fields})
+
+
+def algorithm_budget(quick: bool, offpolicy_steps: int | None = None) -> dict[str, Any]:
+    """experiments/algorithms.py: seeds, PPO and SAC/TD3 env steps, logging, episodes.
+
+    SAC/TD3 do one gradient step per env step, so they get 1e5 steps in full mode (the
+    budget at which off-policy methods are usually compared; wall times in README
+    "Results"), PPO the paper's 4e5.
+    """
+    if quick:
+        return {"seeds": 1, "ppo_steps": 1024, "offpolicy_steps": offpolicy_steps or 1000,
+                "log_every": 250, "episodes": 16}  # fmt: skip
+    return {"seeds": 3, "ppo_steps": 400_000, "offpolicy_steps": offpolicy_steps or 100_000,
+            "log_every": 2000, "episodes": 1000}  # fmt: skip
+
+
+def algorithm_configs(b: dict[str, Any], quick: bool) -> dict[str, Any]:
+    """The PPO ("tuned"), SAC and TD3 ("tuned": the expected-cost reward, scale 0.1)
+    configs of experiments/algorithms.py under budget `b`."""
+    ppo_extra = {k: budget(True)[k] for k in PPO_FIELDS[1:]} if quick else {}
+    shared = {"total_steps": b["offpolicy_steps"], "log_every": b["log_every"]}
+    return {
+        "ppo": ppo.PPOConfig(**ppo.PRESETS["tuned"], total_steps=b["ppo_steps"], **ppo_extra),
+        # α starts at 0.1 ("auto_0.1"): with rewards ≈ −1 per cycle (scale 0.1) SB3's α = 1
+        # lets the entropy bonus dominate the return for the first ~1e4 steps.
+        "sac": sac.SACConfig(**shared, **sac.PRESETS["tuned"], ent_coef_init=0.1),
+        "td3": td3.TD3Config(**shared, **td3.PRESETS["tuned"]),
+    }

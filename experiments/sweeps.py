@@ -1,0 +1,157 @@
+"""The sweeps behind the figures: a figure's grid (`SweepSpec`), its run under the budget
+(`figure_sweep`) and its outputs.
+
+A sweep's chunks go to ``<out>/sweep/<settings hash>/chunks/`` (a rerun with the same
+settings resumes from them). The hash covers the grid, schemes, budgets and DRL
+settings, so runs with other settings (quick vs full, another PPO config) keep their
+chunks side by side instead of recomputing each other's (`run_sweep` recomputes a chunk
+whose fingerprint does not match, in place).
+
+The CSV (`sc3jax.evaluation.sweep.write_csv`) has one row per point and scheme: grid
+axes, scheme, seeds, cost_mean, cost_ci95, state_cost, input_cost, throughput, diverged,
+nonfinite, expected_cost, share_0..K-1; the `drl` rows pool the seeds (per-episode costs
+averaged over the seeds on the same draws, CI over episodes), `drl_seed<i>` rows are the
+single agents.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from experiments import budgets, setup
+from sc3jax import paper_scenario
+from sc3jax.evaluation.sweep import Grid, drl_runner, run_sweep, write_csv
+
+#: Schemes of every cost figure (model §5).
+COST_SCHEMES = ("drl", "equal", "sensing", "communication", "greedy", "full")
+#: Metric columns that must be numbers (never NaN) in every CSV row.
+METRICS = ("cost_mean", "cost_ci95", "state_cost", "input_cost", "throughput", "diverged")
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """A figure's grid: full-mode `axes`, the `quick` subset (≤ 2 values per axis), the
+    base system and scenario overrides, and the schemes."""
+
+    axes: dict[str, tuple]
+    quick: dict[str, tuple]
+    system: str = "paper"
+    overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    schemes: tuple[str, ...] = COST_SCHEMES
+
+    def grid(self, quick: bool) -> Grid:
+        return Grid(axes=dict(self.quick if quick else self.axes), system=self.system,
+                    overrides=dict(self.overrides))  # fmt: skip
+
+    def base_scenario(self):
+        return paper_scenario(system=self.system, **self.overrides)
+
+
+def add_spec_args(p: argparse.ArgumentParser) -> None:
+    """`--schemes` and `--values`: explore a figure's range (e.g. baselines only)."""
+    p.add_argument("--schemes", nargs="+", default=None, metavar="NAME",
+                   help="schemes to run (default: the figure's)")  # fmt: skip
+    p.add_argument(
+        "--values",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="X",
+        help="values of the x axis, in the CSV's units (default: the figure's)",
+    )
+
+
+def spec_from_args(spec: SweepSpec, args: argparse.Namespace, x: str) -> SweepSpec:
+    """`spec` with `--schemes` / `--values` applied (the values replace the x axis in both
+    the full and the quick grid)."""
+    if getattr(args, "schemes", None):
+        spec = dataclasses.replace(spec, schemes=tuple(args.schemes))
+    if getattr(args, "values", None):
+        values = tuple(args.values)
+        spec = dataclasses.replace(spec, axes={**spec.axes, x: values},
+                                   quick={**spec.quick, x: values})  # fmt: skip
+    return spec
+
+
+def settings(args: argparse.Namespace, schemes: Sequence[str]) -> dict[str, Any]:
+    """The DRL config (key "ppo", None without drl), seeds, evaluation and chunking."""
+    b = budgets.budget(args.quick)
+    chunk = args.chunk_size or b["chunk_size"]
+    ppo = budgets.ppo_config(args.quick)
+    return {"ppo": dataclasses.asdict(ppo) if "drl" in schemes else None,
+            "seeds": b["seeds"], "train_seed": args.seed, "eval_seed": args.seed,
+            "episodes": b["episodes"], "chunk_size": chunk}  # fmt: skip
+
+
+def settings_hash(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+
+
+@dataclasses.dataclass
+class SweepResult:
+    rows: list[dict]
+    grid: Any
+    settings: dict[str, Any]
+    sweep_dir: Path
+    seconds: float
+    reused: bool  # chunks came from another figure's directory
+
+
+def figure_sweep(
+    args: argparse.Namespace,
+    out: Path,
+    spec: SweepSpec,
+    reuse_from: str | None = None,
+) -> SweepResult:
+    """Run (or resume) the sweep of `spec` under the budget of `args`.
+
+    The chunks go to ``out/sweep/<hash>/``; with `reuse_from` (a figure name), the same
+    settings' chunk directory of that figure beside `out` (``out.parent/<reuse_from>``) is
+    used when it exists, so e.g. state_input_cost reads cost_vs_bmax's finished sweep.
+    """
+    b = budgets.budget(args.quick)
+    schemes = tuple(spec.schemes)
+    grid = spec.grid(args.quick)
+    chosen = settings(args, schemes)
+    sub = Path("sweep") / settings_hash({"grid": grid.to_dict(), "schemes": list(schemes),
+                                         **chosen})  # fmt: skip
+    sweep_dir, reused = out / sub, False
+    if reuse_from is not None and (out.parent / reuse_from / sub).is_dir():
+        sweep_dir, reused = out.parent / reuse_from / sub, True
+    drl = None
+    if "drl" in schemes:
+        drl = drl_runner(budgets.ppo_config(args.quick), seeds=b["seeds"],
+                         episodes=b["episodes"], train_seed=args.seed)  # fmt: skip
+    start = time.perf_counter()
+    rows = run_sweep(grid, schemes, sweep_dir, seed=args.seed, episodes=b["episodes"],
+                     chunk_size=chosen["chunk_size"], progress=not args.quiet,
+                     drl=drl)  # fmt: skip
+    seconds = time.perf_counter() - start
+    return SweepResult(rows, grid, chosen, sweep_dir, seconds, reused)
+
+
+def sweep_config(result: SweepResult, spec: SweepSpec) -> dict[str, Any]:
+    """What a figure's JSON records about its sweep."""
+    return {"grid": result.grid.to_dict(), "schemes": list(spec.schemes),
+            **result.settings, "sweep_dir": str(result.sweep_dir),
+            "reused_sweep": result.reused, "sweep_seconds": result.seconds}  # fmt: skip
+
+
+def write_outputs(
+    paths: dict[str, Path],
+    name: str,
+    rows: list[dict],
+    config: dict[str, Any],
+    scenario: Any,
+) -> None:
+    """The CSV of every row, and the JSON of the config and the base scenario."""
+    write_csv(rows, paths["csv"])
+    setup.write_json(paths["json"], {"figure": name, "config": config,
+                                     "scenario": scenario.to_dict()})  # fmt: skip
