@@ -1,13 +1,22 @@
-"""Shared fixtures: float64 for reference tests, the paper scenario."""
+"""Shared fixtures: float64 for reference tests.
 
-import os
+`sc3jax.configure_cpu()` runs here, before JAX computes anything: single-threaded Eigen
+makes the loop's tiny batched matrix products several times faster on CPU. It is the
+only place in the suite that sets XLA_FLAGS (a user's own XLA_FLAGS entries win).
 
-# Before JAX starts: tiny batched matrix products run several times faster without
-# Eigen's multi-threading on CPU (see sc3jax.ppo); set here so the suite stays fast.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+The suite also compiles with most XLA optimisations off (`jax_disable_most_optimizations`,
+a JAX option, not an XLA flag): the tests' programs are small and short-running, so
+compilation dominates, and it takes about a third less CPU time that way.
+"""
+
+import sc3jax
+
+sc3jax.configure_cpu()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+
+jax.config.update("jax_disable_most_optimizations", True)
 
 
 @pytest.fixture

@@ -1,5 +1,6 @@
-"""SC3BraxEnv: the brax Env interface, fresh episodes under brax's auto-reset, gradients,
-and brax's own trainers (PPO here; SAC and APG marked slow)."""
+"""SC3BraxEnv (sc3jax.compat.brax): the brax Env interface, the shared training reward,
+fresh episodes under brax's auto-reset, gradients, and brax's own trainers (PPO here; SAC
+and APG marked slow). Skipped without brax."""
 
 import pytest
 
@@ -11,10 +12,12 @@ import numpy as np  # noqa: E402
 from brax.envs.base import Env  # noqa: E402
 from brax.envs.wrappers import training as brax_training  # noqa: E402
 
-from sc3jax import env as sc3env  # noqa: E402
-from sc3jax.brax_env import SC3BraxEnv, brax_scheme, flat_obs, split_obs  # noqa: E402
-from sc3jax.evaluate import evaluate  # noqa: E402
-from sc3jax.scenario import paper_scenario  # noqa: E402
+from sc3jax.compat.brax import SC3BraxEnv, brax_scheme, flat_obs, split_obs  # noqa: E402
+from sc3jax.evaluation import evaluate  # noqa: E402
+from sc3jax.loop import env as sc3env  # noqa: E402
+from sc3jax.loop import wrappers  # noqa: E402
+from sc3jax.loop.reward import cost_floor, make_training_reward  # noqa: E402
+from sc3jax.loop.scenario import paper_scenario  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -51,9 +54,28 @@ def test_interface(benv, scenario):
 
 
 def test_expected_reward(scenario):
+    """"expected" is −scale·(tr(SV) + tr(M P_t)), as for every sc3jax trainer (the metric
+    expected_cost is tr(M P_t) alone)."""
     e = SC3BraxEnv(scenario, reward="expected", reward_scale=0.1)
     s = e.step(e.reset(jax.random.PRNGKey(1)), jnp.zeros(scenario.num_sensors))
-    assert float(s.reward) == pytest.approx(-0.1 * float(s.metrics["expected_cost"]), rel=1e-6)
+    expected = float(cost_floor(scenario)) + float(s.metrics["expected_cost"])
+    assert float(s.reward) == pytest.approx(-0.1 * expected, rel=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["sampled", "expected"])
+def test_reward_is_the_training_reward(scenario, kind):
+    """The adapter's reward is loop.reward.make_training_reward of the allocation step it
+    takes (step key = the first of split(info["rng"], 3)), for both kinds."""
+    e = SC3BraxEnv(scenario, reward=kind, reward_scale=0.3)
+    state = e.reset(jax.random.PRNGKey(2))
+    action = jnp.asarray([0.4, -0.3, 0.9, -1.0])
+    for _ in range(3):
+        k_step = jax.random.split(state.info["rng"], 3)[0]
+        _, _, reward, _, info = wrappers.step(k_step, state.pipeline_state, action, scenario)
+        want, _ = make_training_reward(kind, 0.3, scenario)(reward, info)
+        state = jax.jit(e.step)(state, action)
+        np.testing.assert_allclose(state.reward, want, rtol=1e-5)
+        np.testing.assert_allclose(state.metrics["cost"], info["cost"], rtol=1e-5)
 
 
 def test_noise_advances(benv, scenario):
@@ -202,7 +224,8 @@ def test_brax_apg_trains(benv, scenario):
 
 def test_gradient_guard_below_onset(benv, scenario):
     """A sensor with a tiny positive bandwidth (below its rate onset) gives a NaN gradient in
-    sc3jax.env.step; the env's guard turns it into 0, so APG trajectories stay finite."""
+    sc3jax.loop.wrappers.step; the adapter's guard turns it into 0, so APG trajectories stay
+    finite."""
     s = benv.reset(jax.random.PRNGKey(6))
     a = jnp.array([-0.999] + [0.0] * (scenario.num_sensors - 1))
     g = jax.jit(jax.grad(lambda a: benv.step(s, a).reward))(a)

@@ -1,4 +1,4 @@
-"""Channel model (sc3jax.channel): path loss, Rayleigh fading, finite-blocklength rate and
+"""Channel model (sc3jax.loop.channel): path loss, Rayleigh fading, finite-blocklength rate and
 rate-to-distortion map, checked against hand computations of the paper's formulas."""
 
 import math
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sc3jax import channel, scenario
+from sc3jax.loop import channel, scenario
 
 # Paper defaults (§IV-A)
 N0 = 10 ** (-174 / 10) * 1e-3  # W/Hz
@@ -20,7 +20,7 @@ B_MAX = 50e3
 
 
 def ref_rate(B, h2, p=P_TX, N0=N0, T=T, eps=EPS):
-    """Paper eq. (13) in float64 NumPy/SciPy, with the SPEC §1.3 clamp, for B > 0."""
+    """Paper eq. (13) in float64 NumPy/SciPy, with the model §1.3 clamp, for B > 0."""
     B, h2 = np.broadcast_arrays(np.asarray(B, np.float64), np.asarray(h2, np.float64))
     gamma = h2 * p / (B * N0)
     shannon = B * np.log1p(gamma) / np.log(2)
@@ -95,7 +95,7 @@ def test_fbl_rate_monotone_in_channel_gain(x64):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="SPEC §1.3 clamp: at γ ≲ 0.005 the clamp returns the (tiny) Shannon rate, at "
+    reason="model §1.3 clamp: at γ ≲ 0.005 the clamp returns the (tiny) Shannon rate, at "
     "γ ~ 0.01-1 it returns 0, so R is not monotone in |h|² at very low SNR",
 )
 def test_fbl_rate_monotone_in_channel_gain_very_low_snr(x64):
@@ -122,7 +122,7 @@ def test_fbl_rate_monotone_in_bandwidth_strong_channel(x64, h2):
 
 
 def test_fbl_rate_weak_channel_peaks_then_falls(x64):
-    """SPEC note: for a weak channel R(B) rises, peaks and then falls again."""
+    """model §1.3 note: for a weak channel R(B) rises, peaks and then falls again."""
     h2 = 1e-15
     B = np.linspace(0, B_MAX, 10001)
     R = rate(B, h2)

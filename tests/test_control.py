@@ -1,4 +1,4 @@
-"""LQR / DARE and Kalman filter (sc3jax.control) against independent references.
+"""LQR / DARE and Kalman filter (sc3jax.loop.control) against independent references.
 
 References: python-control's `dlqr` for the Riccati solution and gain, float64
 NumPy implementations of the textbook Kalman formulas, finite differences for
@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import control, scenario
+from sc3jax.loop import control, scenario
 
 
 def _rel_err(a, b):

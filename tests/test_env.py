@@ -1,5 +1,6 @@
-"""The SC3 environment (sc3jax.env): the LQG expected-cost identity by Monte Carlo, reset
-distribution, silent sensors, termination / truncation / autoreset, batching."""
+"""The SC3 environment (sc3jax.loop.env): the LQG expected-cost identity by Monte Carlo, reset
+distribution, silent sensors, termination / truncation, batching. The action maps and
+auto-reset wrappers are in tests/test_wrappers.py."""
 
 import math
 
@@ -8,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import channel, env
-from sc3jax.scenario import paper_scenario
+from sc3jax.loop import channel, env, wrappers
+from sc3jax.loop.scenario import paper_scenario
 
 
 @pytest.fixture(scope="module")
@@ -19,6 +20,11 @@ def scen():
 
 #: one compiled cycle, shared by the tests below (the scenario is an argument, not a constant)
 _step = jax.jit(env.step_bandwidth)
+_reset = jax.jit(env.reset)
+_posterior_cov = jax.jit(env.posterior_cov)
+_link_precision = jax.jit(env.link_precision)
+#: the trainers' step: allocation action map and auto-reset around env.step_bandwidth
+_step_autoreset = wrappers.agent_step("allocation", auto_reset=True)
 
 
 def _equal(s):
@@ -38,11 +44,11 @@ def _sensing(state, s):
     "B_max,mode,alloc,episodes",
     [
         (100e3, "innovation", "equal", 8192),
-        (100e3, "second_moment", "sensing", 4096),
+        pytest.param(100e3, "second_moment", "sensing", 4096, marks=pytest.mark.slow),
     ],
 )
 def test_expected_cost_identity_monte_carlo(B_max, mode, alloc, episodes):
-    """SPEC §1: E[Σ c_t] + E[x_{N+1}^T S x_{N+1}] = tr(S P1) + N tr(S V) + Σ_t E[tr(M P_t)]."""
+    """model §1: E[Σ c_t] + E[x_{N+1}^T S x_{N+1}] = tr(S P1) + N tr(S V) + Σ_t E[tr(M P_t)]."""
     s = paper_scenario(B_max=B_max, signal_variance=mode)
     N = 40
 
@@ -70,7 +76,7 @@ def test_expected_cost_identity_monte_carlo(B_max, mode, alloc, episodes):
 
 def test_cost_split_and_expected_cost(scen):
     s = scen
-    state, _ = env.reset(jax.random.key(0), s)
+    state, _ = _reset(jax.random.key(0), s)
     B = _equal(s)
     new, _, reward, _, info = _step(jax.random.key(1), state, B, s)
     x = np.asarray(state.x, np.float64)
@@ -80,7 +86,7 @@ def test_cost_split_and_expected_cost(scen):
         float(info["state_cost"]) + float(info["input_cost"]), rel=1e-6
     )
     assert float(reward) == -float(info["cost"])
-    P_post = np.asarray(env.posterior_cov(B, state, s), np.float64)
+    P_post = np.asarray(_posterior_cov(B, state, s), np.float64)
     M = np.asarray(s.M, np.float64)
     assert float(info["expected_cost"]) == pytest.approx(np.trace(M @ P_post), rel=1e-5)
     # the prior of the next cycle is the predicted posterior
@@ -120,7 +126,7 @@ def test_reset_distribution(scen):
 
 
 def test_observation_encoding(scen):
-    state, obs = env.reset(jax.random.key(3), scen)
+    state, obs = _reset(jax.random.key(3), scen)
     K = scen.num_sensors
     snr = np.asarray(state.h2, np.float64) * 0.1 * K / (float(scen.B_max) * float(scen.N0))
     np.testing.assert_allclose(obs.channel, 10 * np.log10(snr) / 20, rtol=1e-4, atol=1e-5)
@@ -143,13 +149,13 @@ def _ref_posterior(P, C, pi):
 @pytest.mark.parametrize("k", [0, 3])
 def test_zero_bandwidth_sensor_is_ignored(k):
     s = paper_scenario(B_max=80e3)
-    state, _ = env.reset(jax.random.key(11), s)
+    state, _ = _reset(jax.random.key(11), s)
     # a few cycles so that xhat and P are generic
     for i in range(3):
         state = _step(jax.random.key(20 + i), state, _equal(s), s)[0]
     K = s.num_sensors
     B = jnp.where(jnp.arange(K) == k, 0.0, s.B_max / (K - 1))
-    D, pi = env.link_precision(B, state, s)
+    D, pi = _link_precision(B, state, s)
     assert float(D[k]) == 0.0 and float(pi[k]) == 0.0
     assert np.all(np.asarray(pi)[np.arange(K) != k] > 0)
     # the rate at B_k = 0 is exactly zero
@@ -158,7 +164,7 @@ def test_zero_bandwidth_sensor_is_ignored(k):
     f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
     P_ref = _ref_posterior(f64(state.P), f64(s.C), f64(pi))
     tol = dict(rtol=1e-4, atol=1e-5 * np.abs(P_ref).max())
-    np.testing.assert_allclose(env.posterior_cov(B, state, s), P_ref, **tol)
+    np.testing.assert_allclose(_posterior_cov(B, state, s), P_ref, **tol)
     key = jax.random.key(99)
     new, _, _, _, info = _step(key, state, B, s)
     assert float(info["throughput"][k]) == 0.0
@@ -177,11 +183,11 @@ def test_zero_bandwidth_sensor_is_ignored(k):
 
 
 def test_all_zero_bandwidth_is_finite(scen):
-    state, _ = env.reset(jax.random.key(0), scen)
+    state, _ = _reset(jax.random.key(0), scen)
     new, obs, r, _, info = _step(jax.random.key(1), state, jnp.zeros(4), scen)
     for leaf in jax.tree.leaves((new, obs, r, info)):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    np.testing.assert_allclose(env.posterior_cov(jnp.zeros(4), state, scen), state.P, rtol=1e-6)
+    np.testing.assert_allclose(_posterior_cov(jnp.zeros(4), state, scen), state.P, rtol=1e-6)
 
 
 # --------------------------------------------------------------------------- episode rules
@@ -213,7 +219,7 @@ def _run(B_max, seed, num_episodes=256):
 
 def test_termination_rule():
     s, (cost, term, trunc, done, div, count, t) = _run(10e3, 0)
-    assert term.any(axis=1).mean() > 0.5  # at 10 kHz most episodes diverge (SPEC §2)
+    assert term.any(axis=1).mean() > 0.5  # at 10 kHz most episodes diverge (model §2)
     # terminated exactly when the last `unstable_steps` costs all exceed the threshold
     over = cost > float(s.cost_threshold)
     run = np.zeros_like(over[:, 0], dtype=int)
@@ -233,7 +239,7 @@ def test_termination_rule():
 def test_diverged_is_sticky():
     """Once set, `diverged` survives cycles whose cost is back below the threshold."""
     s = paper_scenario(B_max=200e3)
-    state, _ = env.reset(jax.random.key(0), s)
+    state, _ = _reset(jax.random.key(0), s)
     state = state.replace(x=jnp.zeros(4), xhat=jnp.zeros(4), P=0.01 * jnp.eye(4),
                           unstable_count=jnp.asarray(5, jnp.int32),
                           diverged=jnp.asarray(True))  # fmt: skip
@@ -257,42 +263,6 @@ def test_truncation_at_horizon():
     np.testing.assert_array_equal(t[0], np.arange(1, s.horizon + 1))
 
 
-def test_step_autoreset():
-    s = paper_scenario(horizon=3)
-    state, obs = env.reset(jax.random.key(0), s)
-    action = jnp.asarray([0.5, -0.2, 0.1, 0.9])
-
-    @jax.jit
-    def both(key, state):
-        k_step, k_reset = jax.random.split(key)
-        return (env.step_autoreset(key, state, action, s), env.step(k_step, state, action, s),
-                env.reset(k_reset, s))  # fmt: skip
-
-    dones = []
-    for i in range(7):
-        (new_state, new_obs, r, done, info), ref, (rs, ro) = both(jax.random.key(100 + i), state)
-        ref_state, ref_obs, ref_r, ref_done, _ = ref
-        assert float(r) == float(ref_r) and bool(done) == bool(ref_done)
-        # final_obs is the pre-reset observation
-        for a, b in zip(info["final_obs"], ref_obs, strict=True):
-            np.testing.assert_array_equal(a, b)
-        if bool(done):
-            expect_state, expect_obs = rs, ro
-            assert int(new_state.t) == 0 and not bool(new_state.diverged)
-            np.testing.assert_array_equal(new_state.xhat, 0.0)
-            np.testing.assert_array_equal(new_state.P, s.P1)
-        else:
-            expect_state, expect_obs = ref_state, ref_obs
-            assert int(new_state.t) == int(state.t) + 1
-        for a, b in zip(jax.tree.leaves(new_state), jax.tree.leaves(expect_state), strict=True):
-            np.testing.assert_array_equal(a, b)
-        for a, b in zip(new_obs, expect_obs, strict=True):
-            np.testing.assert_array_equal(a, b)
-        dones.append(bool(done))
-        state = new_state
-    assert dones == [False, False, True, False, False, True, False]
-
-
 # --------------------------------------------------------------------------- batching
 
 
@@ -306,7 +276,7 @@ def test_vmapped_4096_envs_finite(scen):
         def body(states, key):
             ka, ks = jax.random.split(key)
             actions = 1.5 * jax.random.normal(ka, (n_env, scen.num_sensors))
-            out = jax.vmap(env.step_autoreset, (0, 0, 0, None))(
+            out = jax.vmap(_step_autoreset, (0, 0, 0, None))(
                 jax.random.split(ks, n_env), states, actions, scen
             )
             return out[0], out[1:]
@@ -318,30 +288,6 @@ def test_vmapped_4096_envs_finite(scen):
     for leaf in jax.tree.leaves((states, obs, r, info)):
         assert np.all(np.isfinite(np.asarray(leaf)))
     np.testing.assert_allclose(np.asarray(info["bandwidth"]).sum(-1), float(scen.B_max), rtol=1e-5)
-
-
-def test_action_to_bandwidth():
-    B_max = 50e3
-    np.testing.assert_allclose(env.action_to_bandwidth(-jnp.ones(4), B_max), B_max / 4)
-    np.testing.assert_allclose(env.action_to_bandwidth(-5 * jnp.ones(3), B_max), B_max / 3)
-    np.testing.assert_allclose(env.action_to_bandwidth(jnp.zeros(4), B_max), B_max / 4)
-    np.testing.assert_allclose(
-        env.action_to_bandwidth(jnp.asarray([5.0, -1.0, -1.0, -1.0]), B_max), [B_max, 0, 0, 0]
-    )
-    # clipped to [−1, 1] before the shares: [2, 0, −3, 0] → weights [2, 1, 0, 1]
-    np.testing.assert_allclose(
-        env.action_to_bandwidth(jnp.asarray([2.0, 0.0, -3.0, 0.0]), B_max),
-        np.array([2, 1, 0, 1]) / 4 * B_max,
-    )
-    a = jax.random.uniform(jax.random.key(0), (1000, 4), minval=-2, maxval=2)
-    a = a.at[0].set(-1.0)
-    B = np.asarray(env.action_to_bandwidth(a, B_max))
-    assert B.shape == (1000, 4) and np.all(B >= 0) and np.all(np.isfinite(B))
-    np.testing.assert_allclose(B.sum(-1), B_max, rtol=1e-5)
-    np.testing.assert_allclose(B[0], B_max / 4)
-    # gradients of the share map are finite at the all −1 corner as well
-    g = jax.grad(lambda x: env.action_to_bandwidth(x, B_max)[0])(-jnp.ones(4))
-    assert np.all(np.isfinite(np.asarray(g)))
 
 
 # --------------------------------------------------------------------------- signal variance
@@ -392,10 +338,11 @@ def test_gradient_through_step_is_finite_below_onset():
     """A sensor with a tiny bandwidth below its rate onset (π = 0) must give finite
     gradients (no 0·∞ from √π): the loop is used with analytic policy gradients."""
     s = paper_scenario()
-    st, _ = env.reset(jax.random.PRNGKey(0), s)
+    st, _ = _reset(jax.random.PRNGKey(0), s)
 
-    def reward(a):
-        return env.step(jax.random.PRNGKey(1), st, a, s)[2]
+    @jax.jit
+    def grad(a):
+        return jax.grad(lambda a: wrappers.step(jax.random.PRNGKey(1), st, a, s)[2])(a)
 
     for a in ([-0.999, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.3, -0.2, 0.9, -0.99999]):
-        assert np.all(np.isfinite(jax.grad(reward)(jnp.asarray(a))))
+        assert np.all(np.isfinite(grad(jnp.asarray(a))))

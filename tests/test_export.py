@@ -1,4 +1,5 @@
-"""The NumPy-only actor export matches `ppo.policy_action` (paper §III-E deployment)."""
+"""The NumPy-only actor export (sc3jax.deploy.export, paper §III-E deployment) matches the
+deterministic actor of every agent: PPO (both networks, allocation and scheduling), SAC, TD3."""
 
 import subprocess
 import sys
@@ -8,9 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import env, networks, paper_scenario, ppo
-from sc3jax.env import Observation
-from sc3jax.export import export_actor_npz, numpy_actor, numpy_observation
+from sc3jax import agents, paper_scenario
+from sc3jax.agents import networks, ppo
+from sc3jax.agents.normalization import RunningStats
+from sc3jax.deploy.export import export_actor_npz, numpy_actor, numpy_observation
+from sc3jax.loop import env
+from sc3jax.loop.env import Observation
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +24,7 @@ def scenario():
 
 def _params(key, network, sizes, K):
     """Random-init params with a larger policy head, so actions spread over [−1, 1]."""
-    params = networks.init_params(key, network, sizes, K)
+    params = jax.jit(networks.init_params, static_argnums=(1, 2, 3))(key, network, tuple(sizes), K)
     out = params["params"]["actor"]["out"]
     out = {**out, "kernel": 150.0 * out["kernel"], "bias": 0.2 * jnp.arange(K, dtype=jnp.float32)}
     return {"params": {**params["params"], "actor": {**params["params"]["actor"], "out": out}}}
@@ -43,7 +47,7 @@ def _stats(key, sizes):
     var = Observation(
         *(jnp.exp(jax.random.normal(k, (n,))) for k, n in zip(ks[3:], sizes, strict=True))
     )
-    return ppo.RunningStats(mean, var, jnp.asarray(100.0))
+    return RunningStats(mean, var, jnp.asarray(100.0))
 
 
 @pytest.mark.parametrize("network", networks.NETWORKS)
@@ -55,7 +59,10 @@ def test_numpy_actor_matches_policy_action(tmp_path, scenario, network, normaliz
     params = _params(k_p, network, sizes, K)
     stats = _stats(k_s, sizes) if normalize_obs else None
     obs = _observations(k_o, sizes)
-    path = export_actor_npz(params, config, tmp_path / "actor.npz", obs_stats=stats)
+    state = ppo.init_state(jax.random.key(0), scenario, config).replace(params=params)
+    if stats is not None:
+        state = state.replace(obs_stats=stats)
+    path = export_actor_npz(state, config, tmp_path / "actor.npz")
     act = numpy_actor(path)
     got = act(tuple(np.asarray(x) for x in obs))
     want = np.asarray(ppo.policy_action(params, obs, config, stats))
@@ -86,8 +93,8 @@ def test_export_from_train_state_needs_no_jax(tmp_path, scenario):
     groups = numpy_observation(st.h2, st.xhat, st.P, s.p, float(s.B_max), float(s.N0))
     for a, b in zip(groups, obs, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-    want = np.asarray(ppo.make_actor(state, config)(obs))
-    # load sc3jax/export.py by file in a fresh interpreter where `import jax` fails
+    want = np.asarray(agents.make_actor(state, config)(obs))
+    # load sc3jax/deploy/export.py by file in a fresh interpreter where `import jax` fails
     code = (
         "import sys, importlib.util, numpy as np\n"
         "sys.modules['jax'] = None\n"
@@ -101,6 +108,60 @@ def test_export_from_train_state_needs_no_jax(tmp_path, scenario):
 
 
 def _export_file():
-    import sc3jax.export
+    import sc3jax.deploy.export
 
-    return sc3jax.export.__file__
+    return sc3jax.deploy.export.__file__
+
+
+def _spread_offpolicy(state, scale=100.0):
+    """An off-policy train state whose actor's output layer is scaled (actions spread)."""
+    params = state.learner.actor_params
+    out = params["params"]["head"]["out"]
+    out = {**out, "kernel": scale * out["kernel"]}
+    params = {"params": {**params["params"], "head": {**params["params"]["head"], "out": out}}}
+    return state.replace(learner=state.learner.replace(actor_params=params))
+
+
+@pytest.mark.parametrize(("algo", "output"), [("sac", "tanh_mean"), ("td3", "tanh")])
+def test_numpy_actor_matches_offpolicy_actor(tmp_path, scenario, algo, output):
+    """SAC (tanh of the Gaussian mean) and TD3 (tanh of the actor): the NumPy forward pass
+    of the exported trunk and head matches the JAX deterministic actor."""
+    sizes, K = env.observation_sizes(scenario), scenario.num_sensors
+    config = agents.make_config(algo, total_steps=100, log_every=100)
+    state = _spread_offpolicy(agents.get_agent(algo).init_state(jax.random.key(3), scenario,
+                                                                 config))  # fmt: skip
+    obs = _observations(jax.random.key(4), sizes)
+    path = export_actor_npz(state, config, tmp_path / f"{algo}.npz")
+    act = numpy_actor(path)
+    assert (act.agent, act.network, act.action_dim) == (algo, "three_path", K)
+    got = act(tuple(np.asarray(x) for x in obs))
+    want = np.asarray(jax.jit(agents.make_actor(state, config))(obs))
+    assert got.shape == (64, K) and np.mean(np.abs(want) > 0.5) > 0.2  # spread
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
+    with np.load(path) as data:
+        assert str(data["meta/output"]) == output and not bool(data["meta/normalize_obs"])
+        params = [k for k in data.files if k.startswith("params/")]
+        assert params and all(k.startswith(("params/trunk/", "params/head/")) for k in params)
+    with pytest.raises(ValueError, match="batched"):
+        batch = jax.tree.map(lambda a: jnp.stack([a, a]), state)
+        export_actor_npz(batch, config, tmp_path / "batch.npz")
+
+
+def test_numpy_actor_scheduling_mask(tmp_path, scenario):
+    """A PPO scheduling agent exports as a 0/1 mask (logits > 0), equal to policy_action."""
+    sizes, K = env.observation_sizes(scenario), scenario.num_sensors
+    config = ppo.PPOConfig(action="scheduling", normalize_obs=True)
+    state = ppo.init_state(jax.random.key(0), scenario, config).replace(
+        params=_params(jax.random.key(5), "three_path", sizes, K),
+        obs_stats=_stats(jax.random.key(6), sizes),
+    )
+    obs = _observations(jax.random.key(7), sizes)
+    path = export_actor_npz(state, config, tmp_path / "sched.npz")
+    act = numpy_actor(path)
+    assert (act.agent, act.action_dim) == ("ppo", K)
+    got = act(tuple(np.asarray(x) for x in obs))
+    want = np.asarray(ppo.policy_action(state.params, obs, config, state.obs_stats))
+    assert set(np.unique(want)) == {0.0, 1.0}
+    np.testing.assert_array_equal(got, want)
+    with np.load(path) as data:
+        assert str(data["meta/output"]) == "mask"

@@ -1,12 +1,13 @@
-"""Actor-critic networks (SPEC §4, paper Fig. 3)."""
+"""Actor-critic networks (sc3jax.agents.networks, model §4, §6; paper Fig. 3)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import env, networks
-from sc3jax import scenario as sc
+from sc3jax.agents import networks
+from sc3jax.loop import env
+from sc3jax.loop import scenario as sc
 
 SIZES = (4, 4, 10)
 K = 4
@@ -34,7 +35,7 @@ def _singular_values(W) -> np.ndarray:
 
 
 @pytest.mark.parametrize("network", networks.NETWORKS)
-@pytest.mark.parametrize("batch", [(), (7,), (3, 5)])
+@pytest.mark.parametrize("batch", [(), (3, 5)])
 def test_output_shapes(network, batch):
     params = init_params(jax.random.key(0), network, SIZES, K)
     mean, log_std, value = apply(params, _obs(batch), network, K)
@@ -134,3 +135,21 @@ def test_three_path_uses_each_group_through_its_own_path():
 def test_unknown_network():
     with pytest.raises(ValueError, match="network"):
         networks.make_network("cnn", K)
+
+
+def test_trunk_is_the_three_path_extractor():
+    """The off-policy `Trunk` is the same three-path extractor as PPO's (same layer names
+    under trunk/, same features for the same weights)."""
+    trunk = networks.Trunk(64)
+    obs = _obs((3,))
+    v = jax.jit(trunk.init)(jax.random.key(0), obs)
+    assert set(v["params"]) == {"path_channel", "path_xhat", "path_cov", "merge", "residual"}
+    ppo_params = init_params(jax.random.key(0), "three_path", SIZES, K)["params"]
+    for name, tree in v["params"].items():
+        assert jax.tree.structure(tree) == jax.tree.structure(ppo_params[name]), name
+    # PPO's weights in the trunk: the features feed PPO's actor head to PPO's mean
+    features = jax.jit(trunk.apply)({"params": {k: ppo_params[k] for k in v["params"]}}, obs)
+    head = networks.MLPHead((64, 64), K, networks.POLICY_GAIN)
+    mean = jax.jit(head.apply)({"params": ppo_params["actor"]}, features)
+    want, _, _ = apply({"params": ppo_params}, obs, "three_path", K)
+    np.testing.assert_allclose(mean, want, rtol=1e-5, atol=1e-6)

@@ -1,13 +1,16 @@
-"""The online allocator (paper §III-E) against the simulated loop of `env.step_bandwidth`."""
+"""The online allocator (sc3jax.deploy.online, paper §III-E) against the simulated loop of
+`env.step_bandwidth`, for PPO (allocation and scheduling), SAC and TD3."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import checkpoint, control, env, networks, paper_scenario, ppo
-from sc3jax.allocation import policy_scheme
-from sc3jax.online import OnlineAllocator, update_fn
+from sc3jax import agents, paper_scenario
+from sc3jax.agents import checkpoint, networks, ppo
+from sc3jax.deploy.online import OnlineAllocator, update_fn
+from sc3jax.loop import control, env, wrappers
+from sc3jax.schemes import actor_scheme
 
 
 @pytest.fixture(scope="module")
@@ -15,17 +18,19 @@ def setup():
     s = paper_scenario()
     config = ppo.PPOConfig()
     sizes, K = env.observation_sizes(s), s.num_sensors
-    params = networks.init_params(jax.random.key(7), "three_path", sizes, K)
+    init = jax.jit(networks.init_params, static_argnums=(1, 2, 3))
+    params = init(jax.random.key(7), "three_path", sizes, K)
     out = params["params"]["actor"]["out"]
     big = {**out, "kernel": 100.0 * out["kernel"]}  # actions spread over [−1, 1]
     params = {"params": {**params["params"], "actor": {**params["params"]["actor"], "out": big}}}
-    return s, config, params, OnlineAllocator(params, config, s)
+    state = ppo.init_state(jax.random.key(0), s, config).replace(params=params)
+    return s, config, params, OnlineAllocator(state, config, s)
 
 
 def _reference(s, config, params):
     """One simulated cycle: the drl scheme's B, env.step_bandwidth, and the readings ỹ the
     hub would decode for that cycle's noise (NaN where the link carries nothing)."""
-    scheme = policy_scheme(lambda obs: ppo.policy_action(params, obs, config))
+    scheme = actor_scheme(lambda obs: ppo.policy_action(params, obs, config))
 
     @jax.jit
     def cycle(key, state):
@@ -147,7 +152,7 @@ def test_info_matches_the_functional_update(setup):
     assert alloc.info["precision"][1] == 0.0  # the missing reading
 
 
-def test_from_checkpoint(tmp_path, setup, monkeypatch):
+def test_from_checkpoint(tmp_path, setup):
     s, config, params, alloc = setup
     state = ppo.init_state(jax.random.key(0), s, config).replace(params=params)
     checkpoint.save(tmp_path / "one", state, config, s)
@@ -157,13 +162,82 @@ def test_from_checkpoint(tmp_path, setup, monkeypatch):
     np.testing.assert_array_equal(loaded.allocate(h2), alloc.allocate(h2))
     with pytest.raises(ValueError, match="seed_index"):
         OnlineAllocator.from_checkpoint(tmp_path / "one", seed_index=1)
-    # a seed batch of two agents (as checkpoint.load returns it): seed_index picks one
-    neg_params = jax.tree.map(lambda p: -p, params)
-    batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), state, state.replace(params=neg_params))
-    monkeypatch.setattr(checkpoint, "load", lambda path: (batch, config, s))
-    second = OnlineAllocator.from_checkpoint(tmp_path / "two", seed_index=1)
-    neg = OnlineAllocator(neg_params, config, s)
-    np.testing.assert_array_equal(second.allocate(h2), neg.allocate(h2))
-    assert not np.allclose(neg.allocate(h2), alloc.allocate(h2))
+    batch = jax.tree.map(lambda a: jnp.stack([a, a]), state)
     with pytest.raises(ValueError, match="batched"):
         OnlineAllocator(batch, config, s)
+
+
+@pytest.mark.slow  # a seed-batch checkpoint: its template is a vmapped init, op by op
+def test_from_checkpoint_seed_index(tmp_path, setup):
+    """A seed batch of two agents: seed_index picks one."""
+    s, config, params, alloc = setup
+    state = ppo.init_state(jax.random.key(0), s, config).replace(params=params)
+    h2 = np.asarray(s.g)
+    neg_params = jax.tree.map(lambda p: -p, params)
+    neg_state = state.replace(params=neg_params)
+    batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), state, neg_state)
+    checkpoint.save(tmp_path / "two", batch, config, s)
+    second = OnlineAllocator.from_checkpoint(tmp_path / "two", seed_index=1)
+    neg = OnlineAllocator(neg_state, config, s)
+    np.testing.assert_array_equal(second.allocate(h2), neg.allocate(h2))
+    alloc.reset()
+    assert not np.allclose(neg.allocate(h2), alloc.allocate(h2))
+
+
+def _spread_head(params, scale, bias=None):
+    """Params with the actor's output layer scaled (and a bias), so that the deterministic
+    actions spread (the initial policy head has gain 0.01)."""
+    head = "actor" if "actor" in params["params"] else "head"
+    out = params["params"][head]["out"]
+    out = {**out, "kernel": scale * out["kernel"], "bias": out["bias"] if bias is None else bias}
+    return {"params": {**params["params"], head: {**params["params"][head], "out": out}}}
+
+
+def _check_allocator_is_the_scheme(alloc, state, config, s):
+    """On the twin's reset prior and after one update, allocate(h2) is the agent's scheme on
+    the state that the hub knows (x̂, P, h2)."""
+    scheme = jax.jit(agents.agent_scheme(state, config))
+    h2s = [np.asarray(s.g), np.asarray(s.g) * np.asarray([3.0, 0.1, 1.0, 0.5], np.float32)]
+    alloc.reset()
+    y = np.asarray([0.4, -0.3, 0.2, 0.9], np.float32)
+    outs = []
+    for h2 in h2s:
+        xhat, P = alloc.twin
+        known = env.EnvState(jnp.asarray(xhat), jnp.asarray(xhat), jnp.asarray(P),
+                             jnp.asarray(h2), jnp.zeros((), jnp.int32),
+                             jnp.zeros((), jnp.int32), jnp.zeros((), bool))  # fmt: skip
+        B = alloc.allocate(h2)
+        np.testing.assert_allclose(B, scheme(jax.random.key(0), known, s), rtol=1e-5, atol=1e-3)
+        outs.append(B)
+        alloc.update(y, B, h2)
+    return outs
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_offpolicy_allocator(algo, setup):
+    """OnlineAllocator for SAC and TD3: the deterministic actor's eq. B_k allocation."""
+    s = setup[0]
+    config = agents.make_config(algo, total_steps=100, log_every=100)
+    state = agents.get_agent(algo).init_state(jax.random.key(1), s, config)
+    learner = state.learner.replace(actor_params=_spread_head(state.learner.actor_params, 100.0))
+    state = state.replace(learner=learner)
+    alloc = OnlineAllocator(state, config, s)
+    assert alloc.policy_params is state.learner.actor_params
+    for B in _check_allocator_is_the_scheme(alloc, state, config, s):
+        np.testing.assert_allclose(B.sum(), float(s.B_max), rtol=1e-5)
+        assert np.ptp(B) > 1e3  # not the equal split
+
+
+def test_scheduling_allocator(setup):
+    """A PPO scheduling agent online: B is the schedule's equal split (0 for the others)."""
+    s = setup[0]
+    config = ppo.PPOConfig(action="scheduling")
+    state = ppo.init_state(jax.random.key(2), s, config)
+    bias = jnp.asarray([2.0, -2.0, 2.0, -2.0])  # logits: sensors 0 and 2 scheduled
+    state = state.replace(params=_spread_head(state.params, 1.0, bias))
+    alloc = OnlineAllocator(state, config, s)
+    for B in _check_allocator_is_the_scheme(alloc, state, config, s):
+        np.testing.assert_allclose(B, [float(s.B_max) / 2, 0, float(s.B_max) / 2, 0], rtol=1e-6)
+    mask = ppo.policy_action(state.params, env.reset(jax.random.key(0), s)[1], config)
+    np.testing.assert_array_equal(mask, [1.0, 0.0, 1.0, 0.0])
+    np.testing.assert_allclose(wrappers.schedule_to_bandwidth(mask, s.B_max), B, rtol=1e-6)

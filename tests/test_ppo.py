@@ -1,4 +1,5 @@
-"""PPO trainer (SPEC §4): GAE, loss pieces, rollouts, vmapped training, learning."""
+"""PPO trainer (sc3jax.agents.ppo, model §4): GAE, loss pieces, rollouts, vmapped training,
+the compile cache of agents.train / train_many, learning."""
 
 import dataclasses
 import functools
@@ -9,8 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import env, networks, ppo
-from sc3jax import scenario as sc
+from sc3jax import agents
+from sc3jax.agents import core, networks, ppo
+from sc3jax.agents.distributions import gaussian_entropy, gaussian_log_prob
+from sc3jax.agents.normalization import RunningStats
+from sc3jax.agents.ppo import losses
+from sc3jax.loop import env, wrappers
+from sc3jax.loop import scenario as sc
 
 #: A tiny trainer (the paper's network): 4 envs × 32 steps per update, 3 updates. Tests
 #: share its compiled program (same config, same scenario statics) to stay fast.
@@ -123,9 +129,9 @@ def test_gaussian_log_prob_and_entropy(x64):
     expect = np.sum(
         -0.5 * ((np.asarray(x) - np.asarray(mu)) / sd) ** 2 - np.log(sd * np.sqrt(2 * np.pi))
     )
-    np.testing.assert_allclose(ppo.gaussian_log_prob(x, mu, log_std), expect, rtol=1e-12)
+    np.testing.assert_allclose(gaussian_log_prob(x, mu, log_std), expect, rtol=1e-12)
     np.testing.assert_allclose(
-        ppo.gaussian_entropy(log_std), np.sum(0.5 * np.log(2 * np.pi * np.e * sd**2)), rtol=1e-12
+        gaussian_entropy(log_std), np.sum(0.5 * np.log(2 * np.pi * np.e * sd**2)), rtol=1e-12
     )
 
 
@@ -134,13 +140,13 @@ def test_clipped_surrogate_hand_values(x64):
     adv = jnp.array([1.0, -2.0, 3.0, 2.0, -1.0, -1.0])
     # min(rA, clip(r, .8, 1.2) A): 0.5; -1.8; 3.0; 2.4 (clipped); -1.3; -0.8 (clipped)
     expect = -np.mean([0.5, -1.8, 3.0, 2.4, -1.3, -0.8])
-    np.testing.assert_allclose(ppo.clipped_surrogate(ratio, adv, 0.2), expect, rtol=1e-12)
+    np.testing.assert_allclose(losses.clipped_surrogate(ratio, adv, 0.2), expect, rtol=1e-12)
 
 
 def test_normalize_advantages(x64):
     a = jnp.array([1.0, 2.0, 6.0])
     np.testing.assert_allclose(
-        ppo.normalize_advantages(a), (np.array([1, 2, 6]) - 3) / (np.std([1, 2, 6]) + 1e-8)
+        losses.normalize_advantages(a), (np.array([1, 2, 6]) - 3) / (np.std([1, 2, 6]) + 1e-8)
     )
 
 
@@ -158,11 +164,11 @@ def test_ppo_loss_matches_hand_computation(x64):
     action = 2.0 * jax.random.normal(keys[3], (B, K))  # many outside [-1, 1]
     apply = jax.jit(networks.apply, static_argnums=(2, 3))
     mu0, ls0, _ = apply(params, obs, "three_path", K)
-    old_logp = ppo.gaussian_log_prob(action, mu0, ls0) + 0.3 * jax.random.normal(keys[4], (B,))
+    old_logp = gaussian_log_prob(action, mu0, ls0) + 0.3 * jax.random.normal(keys[4], (B,))
     adv = 3.0 + 5.0 * jax.random.normal(keys[5], (B,))
     ret = jax.random.normal(keys[6], (B,))
     loss_fn = jax.jit(ppo.ppo_loss, static_argnums=(2, 3))
-    loss, aux = loss_fn(params, ppo.Batch(obs, action, old_logp, adv, ret), cfg, K)
+    loss, aux = loss_fn(params, losses.Batch(obs, action, old_logp, adv, ret), cfg, K)
 
     mean, log_std, value = (np.asarray(a) for a in apply(params, obs, "three_path", K))
     sd = np.exp(log_std)
@@ -185,7 +191,7 @@ def test_ppo_loss_matches_hand_computation(x64):
 
     # Without normalisation, the raw advantages enter the surrogate.
     cfg_raw = dataclasses.replace(cfg, normalize_advantages=False)
-    _, aux_raw = loss_fn(params, ppo.Batch(obs, action, old_logp, adv, ret), cfg_raw, K)
+    _, aux_raw = loss_fn(params, losses.Batch(obs, action, old_logp, adv, ret), cfg_raw, K)
     a = np.asarray(adv)
     pg_raw = -np.mean(np.minimum(ratio * a, np.clip(ratio, 0.8, 1.2) * a))
     np.testing.assert_allclose(aux_raw["policy_loss"], pg_raw, rtol=1e-10)
@@ -199,7 +205,7 @@ def test_rollout(small_scenario):
     truncation flags, the expected reward with its scale, running observation stats."""
     s = small_scenario.replace(horizon=5)
     cfg = ROLL
-    fast = dict(compiler_options=ppo.FAST_COMPILE)
+    fast = dict(compiler_options=agents.FAST_COMPILE)
     state = jax.jit(ppo.init_state, static_argnums=2, **fast)(jax.random.key(0), s, cfg)
     params = state.params
     params["params"]["log_std"] = jnp.full((4,), 0.7)  # wide: many samples beyond ±1
@@ -213,7 +219,7 @@ def test_rollout(small_scenario):
         params, traj.obs, "mlp", 4
     )
     np.testing.assert_allclose(
-        traj.log_prob, ppo.gaussian_log_prob(traj.action, mean, log_std), rtol=1e-5, atol=1e-4
+        traj.log_prob, gaussian_log_prob(traj.action, mean, log_std), rtol=1e-5, atol=1e-4
     )
     np.testing.assert_allclose(traj.value, value, rtol=1e-5, atol=1e-5)
     # Horizon 5, no early termination at 40 kHz in 5 cycles: truncation every 5th step.
@@ -228,7 +234,7 @@ def test_rollout(small_scenario):
     # The environment saw the clipped action: replay step 0 of env 0.
     env_keys = jax.random.split(jax.random.split(jax.random.key(1))[1], 12 * 4).reshape(12, 4)
     e0 = jax.tree.map(lambda x: x[0], state.env_state)
-    step = jax.jit(env.step_autoreset)
+    step = jax.jit(wrappers.agent_step("allocation", auto_reset=True))
     *_, info = step(env_keys[0, 0], e0, jnp.clip(traj.action[0, 0], -1, 1), s)
     np.testing.assert_allclose(info["cost"], traj.cost[0, 0], rtol=1e-5)
     # normalize_obs: stats counted every observation seen, and the policy saw normalised ones.
@@ -241,7 +247,7 @@ def test_rollout(small_scenario):
 def test_running_stats_match_numpy(x64):
     rng = np.random.default_rng(0)
     batches = [rng.normal(3.0, 2.0, size=(n, 4)) for n in (1, 5, 17)]
-    stats = ppo.RunningStats.create((4, 4, 4))
+    stats = RunningStats.create((4, 4, 4))
     for b in batches:
         o = env.Observation(jnp.asarray(b), jnp.asarray(b), jnp.asarray(b))
         stats = stats.update(o)
@@ -258,7 +264,7 @@ def test_running_stats_match_numpy(x64):
 @pytest.fixture(scope="module")
 def tiny_train():
     # Compiled once (fast XLA options: these runs are tiny), shared by the tests.
-    return functools.partial(ppo.train, config=TINY, compiler_options=ppo.FAST_COMPILE)
+    return functools.partial(agents.train, config=TINY, compiler_options=agents.FAST_COMPILE)
 
 
 def test_train_shapes_metrics_and_policy_action(small_scenario, tiny_train):
@@ -276,7 +282,7 @@ def test_train_shapes_metrics_and_policy_action(small_scenario, tiny_train):
     _, obs = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(2), 5), small_scenario)
     a = ppo.policy_action(state.params, obs, TINY)
     assert a.shape == (5, 4) and np.all(np.abs(a) <= 1)
-    actor = ppo.make_actor(state, TINY)
+    actor = agents.make_actor(state, TINY)
     np.testing.assert_array_equal(actor(obs), a)
     one = jax.tree.map(lambda x: x[0], obs)
     np.testing.assert_allclose(jax.jit(actor)(one), a[0], rtol=1e-5, atol=1e-6)
@@ -289,7 +295,7 @@ def test_vmap_over_seeds_and_scenarios_equals_separate_runs(tiny_train):
                  for i, b in ((0, 40e3), (1, 100e3)))  # fmt: skip
     scenarios = [s40, s40, s100]
     keys = jax.random.split(jax.random.key(3), 3)
-    states, m = ppo.train_many(keys, sc.stack(scenarios), TINY, ppo.FAST_COMPILE)
+    states, m = agents.train_many(keys, sc.stack(scenarios), TINY, agents.FAST_COMPILE)
     assert m["cost"].shape == (3, TINY.num_updates)
     assert not np.allclose(m["cost"][0], m["cost"][1])  # the seeds differ
     for i, s in enumerate(scenarios):
@@ -300,10 +306,37 @@ def test_vmap_over_seeds_and_scenarios_equals_separate_runs(tiny_train):
             states.params["params"]["log_std"][i], s1.params["params"]["log_std"], atol=1e-5
         )
     # An unbatched scenario is shared by all keys (same compiled program).
-    _, m_shared = ppo.train_many(keys, s40, TINY, ppo.FAST_COMPILE)
+    _, m_shared = agents.train_many(keys, s40, TINY, agents.FAST_COMPILE)
     np.testing.assert_allclose(m_shared["cost"][:2], m["cost"][:2], rtol=1e-5)
     with pytest.raises(ValueError, match="keys"):
-        ppo.train_many(keys[:2], sc.stack(scenarios), TINY)
+        agents.train_many(keys[:2], sc.stack(scenarios), TINY)
+
+
+def test_train_and_train_many_compile_once_per_config(small_scenario, tiny_train):
+    """agents.train / train_many called again with the same config and shapes reuse the
+    compiled program: a hit of core.compiled_train's cache, no new executable in the jitted
+    function, also for another scenario with the same statics (scenarios are traced)."""
+    opts = core.options_key(agents.FAST_COMPILE)
+    other = sc.paper_scenario(B_max=60e3, horizon=20)
+    for batched, run in (
+        (False, lambda k, s: tiny_train(k, s)),
+        (True, lambda k, s: agents.train_many(jax.random.split(k, 3), s, TINY,
+                                              agents.FAST_COMPILE)),
+    ):  # fmt: skip
+        run(jax.random.key(0), small_scenario)  # compiled here or by an earlier test
+        fn = core.compiled_train(agents.spec_of(TINY).make_train, TINY, batched, opts)
+        executables = fn._cache_size()
+        assert executables >= 1
+        info = core.compiled_train.cache_info()
+        run(jax.random.key(1), small_scenario)
+        run(jax.random.key(2), other)
+        after = core.compiled_train.cache_info()
+        assert (after.hits, after.misses) == (info.hits + 2, info.misses), batched
+        assert fn._cache_size() == executables, batched
+    # a different config is a different program
+    info = core.compiled_train.cache_info()
+    assert core.compiled_train(agents.spec_of(TINY).make_train, ROLL, False, opts) is not fn
+    assert core.compiled_train.cache_info().misses == info.misses + 1
 
 
 def test_no_nan_at_20khz_with_terminations(tiny_train):
@@ -315,7 +348,7 @@ def test_no_nan_at_20khz_with_terminations(tiny_train):
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state.params))
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4), compiler_options=ppo.FAST_COMPILE)
+@functools.partial(jax.jit, static_argnums=(3, 4), compiler_options=agents.FAST_COMPILE)
 def _eval_costs(params, scenario, key, config, episodes=256):
     """Mean per-cycle cost over full-horizon episodes (common random numbers) of
     [the trained mean action, uniform random actions, equal allocation]."""
@@ -332,7 +365,7 @@ def _eval_costs(params, scenario, key, config, episodes=256):
                 jax.random.uniform(k_act, (4,), minval=-1.0, maxval=1.0),
                 jnp.zeros((4,)),
             ])  # fmt: skip
-            st, obs, _, _, info = env.step(k_env, st, actions[scheme], scenario)
+            st, obs, _, _, info = wrappers.step(k_env, st, actions[scheme], scenario)
             return (st, obs), info["cost"]
 
         _, costs = jax.lax.scan(body, (st, obs), jax.random.split(k1, scenario.horizon))
@@ -353,7 +386,7 @@ LEARN = ppo.PPOConfig(
 
 def test_learning_beats_random_and_equal_and_cost_falls(small_scenario):
     s = small_scenario
-    state, m = ppo.train(jax.random.key(0), s, LEARN, ppo.FAST_COMPILE)
+    state, m = agents.train(jax.random.key(0), s, LEARN, agents.FAST_COMPILE)
     cost = np.asarray(m["cost"])
     assert cost[-5:].mean() < 0.9 * cost[:5].mean(), cost
     key = jax.random.key(99)
@@ -367,7 +400,7 @@ def test_paper_setting_beats_equal_allocation_at_50khz():
     """The paper's PPO settings (4e5 steps, ~40 s on 2 CPU cores) at the default 50 kHz."""
     s = sc.paper_scenario()
     config = ppo.PPOConfig()
-    state, m = ppo.train(jax.random.key(0), s, config)
+    state, m = agents.train(jax.random.key(0), s, config)
     assert np.all(np.isfinite(m["cost"]))
     trained, rand, equal = np.asarray(_eval_costs(state.params, s, jax.random.key(5), config, 1000))
     assert trained < 0.85 * equal < rand, (trained, equal, rand)

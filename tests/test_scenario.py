@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import control, env, scenario
-from sc3jax.scenario import Scenario, make_scenario, paper_scenario
+from sc3jax.loop import control, env, scenario
+from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario
 
 
 def _paper_fields(**override):
@@ -283,8 +283,9 @@ def test_stack_and_vmap():
     r, B, D = jax.jit(jax.vmap(run))(keys, st)
     assert r.shape == (3,)
     np.testing.assert_allclose(np.asarray(B).sum(-1), [30e3, 50e3, 100e3], rtol=1e-6)
+    run_one = jax.jit(run)  # one scenario at a time (one compilation: scenarios are traced)
     for i, s in enumerate(scens):
-        r_i, B_i, D_i = run(keys[i], s)  # eagerly, one scenario at a time
+        r_i, B_i, D_i = run_one(keys[i], s)
         np.testing.assert_allclose(r[i], r_i, rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(D[i], D_i, rtol=1e-4, atol=1e-3)
 

@@ -1,7 +1,9 @@
-"""DRL transmission scheduling (SPEC §3 `scheduling`): Bernoulli policy pieces, the
-schedule → bandwidth map, rollouts, vmapped training and learning."""
+"""DRL transmission scheduling (model §3.7 `scheduling`, PPOConfig.action="scheduling"):
+Bernoulli policy pieces, rollouts, the scheme, vmapped training and learning. The
+schedule → bandwidth map is tested in tests/test_wrappers.py."""
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -9,9 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import allocation, env, ppo
-from sc3jax import scenario as sc
-from sc3jax.evaluate import evaluate, evaluate_agent
+from sc3jax import agents
+from sc3jax.agents import networks, ppo
+from sc3jax.agents.distributions import bernoulli_entropy, bernoulli_log_prob
+from sc3jax.agents.ppo import losses
+from sc3jax.evaluation import evaluate
+from sc3jax.loop import scenario as sc
+from sc3jax.loop import wrappers
 
 #: A tiny scheduling trainer: 4 envs × 32 steps per update, 3 updates.
 TINY = ppo.PPOConfig(
@@ -32,7 +38,12 @@ def small_scenario():
 
 @pytest.fixture(scope="module")
 def tiny_train():
-    return jax.jit(ppo.make_train(TINY), compiler_options=ppo.FAST_COMPILE)
+    return functools.partial(agents.train, config=TINY, compiler_options=agents.FAST_COMPILE)
+
+
+def _logits(params, obs, config):
+    """The actor head's K outputs (the Bernoulli logits of a scheduling agent)."""
+    return networks.apply(params, obs, config.network, 4, config.hidden)[0]
 
 
 # --------------------------------------------------------------------------- pieces
@@ -50,43 +61,28 @@ def test_bernoulli_log_prob_and_entropy(x64):
     mask = jnp.array([1.0, 0.0, 1.0])
     p = 1 / (1 + np.exp(-np.array([0.0, 2.0, -1.0])))
     want = math.log(p[0]) + math.log(1 - p[1]) + math.log(p[2])
-    np.testing.assert_allclose(ppo.bernoulli_log_prob(mask, logits), want, rtol=1e-12)
+    np.testing.assert_allclose(bernoulli_log_prob(mask, logits), want, rtol=1e-12)
     h = -(p * np.log(p) + (1 - p) * np.log(1 - p))
-    np.testing.assert_allclose(ppo.bernoulli_entropy(logits), h.sum(), rtol=1e-12)
-    np.testing.assert_allclose(ppo.bernoulli_entropy(jnp.zeros(4)), 4 * math.log(2), rtol=1e-12)
+    np.testing.assert_allclose(bernoulli_entropy(logits), h.sum(), rtol=1e-12)
+    np.testing.assert_allclose(bernoulli_entropy(jnp.zeros(4)), 4 * math.log(2), rtol=1e-12)
     # Batched over leading axes, stable at large logits.
     big = jnp.array([[50.0, -50.0]])
     np.testing.assert_allclose(
-        ppo.bernoulli_log_prob(jnp.array([[1.0, 0.0]]), big), 0.0, atol=1e-12
+        bernoulli_log_prob(jnp.array([[1.0, 0.0]]), big), 0.0, atol=1e-12
     )
-    assert np.all(np.isfinite(ppo.bernoulli_log_prob(jnp.array([[0.0, 1.0]]), big)))
-    assert ppo.bernoulli_entropy(big).shape == (1,)
-
-
-def test_schedule_to_bandwidth():
-    B = allocation.schedule_to_bandwidth(jnp.array([1.0, 0.0, 1.0, 1.0]), 60e3)
-    np.testing.assert_allclose(B, [20e3, 0.0, 20e3, 20e3], rtol=1e-6)
-    np.testing.assert_allclose(allocation.schedule_to_bandwidth(jnp.zeros(4), 60e3), 0.0)
-    np.testing.assert_allclose(
-        allocation.schedule_to_bandwidth(jnp.array([0.0, 1.0, 0.0, 0.0]), 50e3), [0, 50e3, 0, 0]
-    )
-    # Every non-empty schedule meets the budget exactly; batched masks.
-    masks = jnp.asarray([[(i >> k) & 1 for k in range(4)] for i in range(16)], jnp.float32)
-    B = allocation.schedule_to_bandwidth(masks, 40e3)
-    total = np.asarray(B.sum(-1))
-    np.testing.assert_allclose(total[1:], 40e3, rtol=1e-6)
-    assert total[0] == 0.0 and np.all(np.asarray(B) >= 0)
+    assert np.all(np.isfinite(bernoulli_log_prob(jnp.array([[0.0, 1.0]]), big)))
+    assert bernoulli_entropy(big).shape == (1,)
 
 
 def test_ppo_loss_scheduling_uses_bernoulli(x64, small_scenario):
     cfg = ppo.PPOConfig(action="scheduling", ent_coef=0.01)
-    state = ppo.init_state(jax.random.key(0), small_scenario, cfg)
+    state = jax.jit(ppo.init_state, static_argnums=2)(jax.random.key(0), small_scenario, cfg)
     obs = jax.tree.map(lambda x: jnp.broadcast_to(x, (5,) + x.shape[1:]), state.obs)
-    logits, _, _ = ppo._apply(state.params, obs, cfg)
+    logits = jax.jit(_logits, static_argnums=2)(state.params, obs, cfg)
     mask = jnp.array([[1, 0, 1, 0], [0, 0, 0, 0], [1, 1, 1, 1], [0, 1, 0, 1], [1, 0, 0, 0]], float)
-    batch = ppo.Batch(obs, mask, ppo.bernoulli_log_prob(mask, logits), jnp.arange(5.0), jnp.ones(5))
-    _, aux = ppo.ppo_loss(state.params, batch, cfg, 4)
-    np.testing.assert_allclose(aux["entropy"], jnp.mean(ppo.bernoulli_entropy(logits)), rtol=1e-10)
+    batch = losses.Batch(obs, mask, bernoulli_log_prob(mask, logits), jnp.arange(5.0), jnp.ones(5))
+    _, aux = jax.jit(ppo.ppo_loss, static_argnums=(2, 3))(state.params, batch, cfg, 4)
+    np.testing.assert_allclose(aux["entropy"], jnp.mean(bernoulli_entropy(logits)), rtol=1e-10)
     np.testing.assert_allclose(aux["approx_kl"], 0.0, atol=1e-12)  # ratio 1 at the old policy
     # Near-zero initial logits (policy head gain 0.01): p ≈ 1/2 for every sensor.
     np.testing.assert_allclose(aux["entropy"], 4 * math.log(2), rtol=1e-3)
@@ -102,9 +98,9 @@ def test_rollout_actions_are_masks(small_scenario):
     a = np.asarray(traj.action)
     assert a.shape == (16, 4, 4) and set(np.unique(a)) <= {0.0, 1.0}
     assert 0.3 < a.mean() < 0.7  # p ≈ 1/2 at init
-    logits, _, _ = ppo._apply(state.params, traj.obs, cfg)
+    logits = _logits(state.params, traj.obs, cfg)
     np.testing.assert_allclose(
-        traj.log_prob, ppo.bernoulli_log_prob(traj.action, logits), rtol=1e-5
+        traj.log_prob, bernoulli_log_prob(traj.action, logits), rtol=1e-5
     )
     assert np.all(np.isfinite(np.asarray(traj.cost)))
 
@@ -112,25 +108,26 @@ def test_rollout_actions_are_masks(small_scenario):
 def test_policy_action_and_agent_scheme(small_scenario):
     state = ppo.init_state(jax.random.key(0), small_scenario, TINY)
     obs = jax.tree.map(lambda x: x[0], state.obs)
-    logits, _, _ = ppo._apply(state.params, obs, TINY)
+    logits = _logits(state.params, obs, TINY)
     m = ppo.policy_action(state.params, obs, TINY)
     np.testing.assert_array_equal(m, (logits > 0).astype(m.dtype))
     env_state = jax.tree.map(lambda x: x[0], state.env_state)
-    B = ppo.agent_scheme(state, TINY)(jax.random.key(0), env_state, small_scenario)
-    np.testing.assert_allclose(B, allocation.schedule_to_bandwidth(m, small_scenario.B_max))
+    B = agents.agent_scheme(state, TINY)(jax.random.key(0), env_state, small_scenario)
+    np.testing.assert_allclose(B, wrappers.schedule_to_bandwidth(m, small_scenario.B_max))
     # The allocation agent's scheme is the paper's action map of the mean action.
     alloc = dataclasses.replace(TINY, action="allocation")
-    B = ppo.agent_scheme(state, alloc)(jax.random.key(0), env_state, small_scenario)
+    B = agents.agent_scheme(state, alloc)(jax.random.key(0), env_state, small_scenario)
     a = ppo.policy_action(state.params, obs, alloc)
-    np.testing.assert_allclose(B, env.action_to_bandwidth(a, small_scenario.B_max), rtol=1e-6)
+    np.testing.assert_allclose(B, wrappers.action_to_bandwidth(a, small_scenario.B_max), rtol=1e-6)
 
 
 # --------------------------------------------------------------------------- training
 
 
+@pytest.mark.slow  # a second trainer program (vmapped); tests/test_ppo.py checks vmap = runs
 def test_vmap_over_seeds_equals_two_runs_and_no_nan(tiny_train, small_scenario):
     keys = jax.random.split(jax.random.key(3), 2)
-    states, m = ppo.train_many(keys, small_scenario, TINY, ppo.FAST_COMPILE)
+    states, m = agents.train_many(keys, small_scenario, TINY, agents.FAST_COMPILE)
     assert m["cost"].shape == (2, TINY.num_updates)
     assert not np.allclose(m["cost"][0], m["cost"][1])
     for i in range(2):
@@ -149,22 +146,28 @@ def test_vmap_over_seeds_equals_two_runs_and_no_nan(tiny_train, small_scenario):
 def test_no_nan_at_20khz_with_terminations(tiny_train):
     s = sc.paper_scenario(B_max=20e3, horizon=20)
     state, m = tiny_train(jax.random.key(0), s)
+    assert m["cost"].shape == (TINY.num_updates,) and int(state.update) == TINY.num_updates
     for k in ("cost", "policy_loss", "value_loss", "entropy", "approx_kl"):
         assert np.all(np.isfinite(m[k])), k
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state.params))
+    # The Gaussian log-std is unused by a scheduling agent: it stays at its init.
+    np.testing.assert_array_equal(state.params["params"]["log_std"], 0.0)
+    # the entropy of K Bernoullis is at most K log 2
+    assert np.all(np.asarray(m["entropy"]) <= 4 * math.log(2) + 1e-5)
 
 
 def _random_mask(key, state, scenario):
     mask = jax.random.bernoulli(key, 0.5, (scenario.num_sensors,)).astype(jnp.float32)
-    return allocation.schedule_to_bandwidth(mask, scenario.B_max)
+    return wrappers.schedule_to_bandwidth(mask, scenario.B_max)
 
 
+@pytest.mark.slow  # ~1 min: a 10k-step training run and two evaluations
 def test_learning_beats_random_schedule(small_scenario):
     s = small_scenario
-    state, m = ppo.train(jax.random.key(0), s, LEARN, ppo.FAST_COMPILE)
+    state, m = agents.train(jax.random.key(0), s, LEARN, agents.FAST_COMPILE)
     assert np.all(np.isfinite(m["cost"]))
     key = jax.random.key(99)
-    trained = evaluate_agent(s, state, LEARN, key, episodes=256)
+    trained = evaluate(s, agents.as_scheme(state, LEARN), key, episodes=256)
     rand = evaluate(s, _random_mask, key, episodes=256)
     assert trained.cost_mean < 0.85 * rand.cost_mean, (trained.cost_mean, rand.cost_mean)
     # Entropy falls as the schedule becomes (more) deterministic.

@@ -1,4 +1,5 @@
-"""Sweep engine: grid == single runs, fake multi-device == one device, resume."""
+"""Sweep engine (sc3jax.evaluation.sweep, model §7): grid == single runs, one compilation per
+scheme for all chunks, fake multi-device == one device, resume, the drl runner."""
 
 import json
 import os
@@ -10,11 +11,16 @@ import jax
 import numpy as np
 import pytest
 
-from sc3jax.evaluate import evaluate
-from sc3jax.sweep import Grid, run_sweep, write_csv
+from sc3jax import agents, schemes
+from sc3jax.evaluation import evaluate
+from sc3jax.evaluation.evaluate import _evaluate_jit
+from sc3jax.evaluation.sweep import Grid, drl_runner, run_sweep, write_csv
 
 EPISODES = 64
 GRID = Grid(axes={"B_max": (40e3, 60e3), "sigma_w2": (0.1, 0.5)})
+#: Chunks of 3 grid points (4 points: a full chunk and a padded one); the tests share the
+#: compiled chunk evaluations of "equal" and "sensing".
+CHUNK = 3
 
 
 def test_grid_points_and_validation():
@@ -39,7 +45,7 @@ def test_axes_edit_the_right_fields():
 
 
 def test_grid_equals_single_runs(tmp_path):
-    rows = run_sweep(GRID, ["equal", "sensing"], tmp_path, episodes=EPISODES, chunk_size=3,
+    rows = run_sweep(GRID, ["equal", "sensing"], tmp_path, episodes=EPISODES, chunk_size=CHUNK,
                      progress=False)  # fmt: skip
     assert len(rows) == 8
     key = jax.random.PRNGKey(0)
@@ -54,10 +60,10 @@ def test_grid_equals_single_runs(tmp_path):
 
 
 def test_resume_after_interruption(tmp_path):
-    kw = dict(episodes=EPISODES, chunk_size=1, progress=False)
+    kw = dict(episodes=EPISODES, chunk_size=CHUNK, progress=False)
     full = run_sweep(GRID, ["equal"], tmp_path / "a", **kw)
     partial = run_sweep(GRID, ["equal"], tmp_path / "b", stop_after_chunks=1, **kw)
-    assert len(partial) == 1
+    assert len(partial) == CHUNK
     resumed = run_sweep(GRID, ["equal"], tmp_path / "b", **kw)
     write_csv(full, tmp_path / "a.csv")
     write_csv(resumed, tmp_path / "b.csv")
@@ -67,10 +73,13 @@ def test_resume_after_interruption(tmp_path):
     assert other != resumed
 
 
+@pytest.mark.slow  # two fresh interpreters, each compiling the sweep
 def test_four_fake_devices_equal_one(tmp_path):
     script = textwrap.dedent(f"""
-        import json, jax
-        from sc3jax.sweep import Grid, run_sweep
+        import json, sys, sc3jax
+        sc3jax.configure_cpu(devices=int(sys.argv[1]))
+        import jax
+        from sc3jax.evaluation.sweep import Grid, run_sweep
         grid = Grid(axes={{"B_max": (40e3, 60e3), "sigma_w2": (0.1, 0.5)}})
         rows = run_sweep(grid, ["equal"], {str(tmp_path)!r} + "/d" + str(jax.device_count()),
                          episodes={EPISODES}, chunk_size=4, progress=False)
@@ -78,10 +87,9 @@ def test_four_fake_devices_equal_one(tmp_path):
     """)
     out = {}
     for n in (1, 4):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}",
-               "JAX_PLATFORMS": "cpu"}  # fmt: skip
-        res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                             text=True, check=True)  # fmt: skip
+        env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+        res = subprocess.run([sys.executable, "-c", script, str(n)], env=env,
+                             capture_output=True, text=True, check=True)  # fmt: skip
         count, rows = json.loads(res.stdout.strip().splitlines()[-1])
         assert count == n
         out[n] = rows
@@ -101,7 +109,7 @@ def test_sweep_cli_with_toml_grid(tmp_path):
     grid_file.write_text("[axes]\nB_max = [40e3, 60e3]\n")
     out = tmp_path / "out"
     assert main(["sweep", "--grid-file", str(grid_file), "--grid", "sigma_w2=0.1,0.5",
-                 "--schemes", "equal", "--episodes", str(EPISODES), "--chunk-size", "4",
+                 "--schemes", "equal", "--episodes", str(EPISODES), "--chunk-size", str(CHUNK),
                  "--out", str(out)]) == 0  # fmt: skip
     text = (out / "results.csv").read_text().splitlines()
     assert text[0].startswith("B_max,sigma_w2,scheme") and len(text) == 5
@@ -110,11 +118,10 @@ def test_sweep_cli_with_toml_grid(tmp_path):
     assert main(["sweep", "--grid", "bogus=1", "--out", str(out)]) == 2
 
 
+@pytest.mark.slow  # trains 4 agents in one program, then 4 single runs
 def test_drl_grid_equals_single_train_and_evaluate(tmp_path):
-    """2x2 grid with drl == four separate ppo.train + evaluate_agent runs (same keys)."""
-    from sc3jax import ppo
-    from sc3jax.evaluate import evaluate_agent
-    from sc3jax.sweep import drl_runner
+    """2x2 grid with drl == four separate agents.train + evaluate runs (same keys)."""
+    from sc3jax.agents import ppo
 
     config = ppo.PPOConfig(total_steps=512, num_steps=256, minibatch_size=128, epochs=2,
                            **ppo.PRESETS["tuned"])  # fmt: skip
@@ -126,9 +133,58 @@ def test_drl_grid_equals_single_train_and_evaluate(tmp_path):
     train_key = jax.random.split(jax.random.key(5), 1)[0]
     for row in pooled_rows:
         scn = GRID.scenario({k: row[k] for k in GRID.axes})
-        state, _ = ppo.train(train_key, scn, config)
-        single = evaluate_agent(scn, state, config, jax.random.PRNGKey(0), episodes=32)
+        state, _ = agents.train(train_key, scn, config)
+        single = evaluate(scn, agents.as_scheme(state, config), jax.random.PRNGKey(0), episodes=32)
         np.testing.assert_allclose(row["cost_mean"], single.cost_mean, rtol=2e-3)
         np.testing.assert_allclose(
             [row[f"share_{k}"] for k in range(4)], single.bandwidth_share, rtol=2e-3, atol=1e-4
         )
+
+
+@pytest.fixture
+def counting_scheme():
+    """A registered scheme ("equal" allocation) that counts how often it is traced."""
+    traces = []
+
+    @schemes.register("trace_counter")
+    def counted(key, state, scenario):
+        traces.append(1)
+        return schemes.get_scheme("equal")(key, state, scenario)
+
+    yield "trace_counter", traces
+    del schemes.SCHEMES["trace_counter"]
+
+
+def test_sweep_compiles_each_scheme_once(tmp_path, counting_scheme):
+    """Every chunk has one shape (the last is padded), so a 2-chunk sweep traces and compiles
+    each scheme's evaluation once, and a resumed or repeated sweep not at all."""
+    name, traces = counting_scheme
+    before = _evaluate_jit._cache_size()
+    kw = dict(episodes=EPISODES, chunk_size=CHUNK, progress=False)  # chunks of 3 and 1 points
+    rows = run_sweep(GRID, [name], tmp_path / "a", stop_after_chunks=1, **kw)
+    assert len(rows) == 3 and len(traces) >= 1
+    first = len(traces)
+    rows = run_sweep(GRID, [name], tmp_path / "a", **kw)  # resumes: the second chunk
+    assert len(rows) == 4 and len(traces) == first
+    rows = run_sweep(GRID, [name], tmp_path / "b", **kw)  # both chunks afresh
+    assert len(rows) == 4 and len(traces) == first
+    assert _evaluate_jit._cache_size() == before + 1
+    equal = [r for r in run_sweep(GRID, ["equal"], tmp_path / "c", **kw)]
+    for a, b in zip(rows, equal, strict=True):
+        np.testing.assert_allclose(a["cost_mean"], b["cost_mean"], rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_drl_runner_takes_any_agent(tmp_path):
+    """The drl hook trains and evaluates any registered agent (here TD3), and its chunk
+    fingerprint names the agent."""
+    config = agents.TD3Config(total_steps=200, log_every=100, learning_starts=50, batch_size=32)
+    runner = drl_runner(config, seeds=2, episodes=16, train_seed=1, name="td3")
+    assert runner.settings["agent"] == "td3"
+    grid = Grid(axes={"B_max": (40e3, 60e3)})
+    rows = run_sweep(grid, ["drl"], tmp_path, episodes=16, chunk_size=2, progress=False,
+                     drl=runner)  # fmt: skip
+    assert sorted({r["scheme"] for r in rows}) == ["td3", "td3_seed0", "td3_seed1"]
+    assert all(np.isfinite(r["cost_mean"]) for r in rows)
+    pooled = [r for r in rows if r["scheme"] == "td3"]
+    assert [r["seeds"] for r in pooled] == [2, 2]

@@ -1,6 +1,7 @@
-"""Allocation schemes (SPEC §3): feasibility of every scheme, global optimality of
-`communication` against brute-force grids, `greedy` against `equal` and a 1-D grid, and the
-fast expected-cost objective against `env.posterior_cov`."""
+"""Allocation schemes (sc3jax.schemes, model §3): feasibility of every scheme, global
+optimality of `communication` against brute-force grids, `greedy` against `equal` and a 1-D
+grid, and the fast expected-cost objective against `env.posterior_cov`. The registry itself
+is tested in tests/test_registry.py."""
 
 from functools import partial
 
@@ -9,8 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import allocation, channel, env
-from sc3jax.scenario import paper_scenario
+from sc3jax import schemes
+from sc3jax.loop import channel, env
+from sc3jax.loop.scenario import paper_scenario
+from sc3jax.schemes import baselines, greedy, rates
 
 N_STATES = 256
 N_DRAWS = 10  # channel draws against the brute force
@@ -27,7 +30,7 @@ def _states(key, s, n, steps=3):
         k_reset, *ks = jax.random.split(k, steps + 1)
         state, _ = env.reset(k_reset, s)
         for kk in ks:
-            state, *_ = env.step_bandwidth(kk, state, allocation.equal(kk, state, s), s)
+            state, *_ = env.step_bandwidth(kk, state, baselines.equal(kk, state, s), s)
         return state
 
     return jax.vmap(one)(jax.random.split(key, n))
@@ -35,7 +38,7 @@ def _states(key, s, n, steps=3):
 
 #: jit + vmap of every scheme over states (scenario traced: one compilation per shape/dtype)
 _BATCHED = {
-    name: jax.jit(jax.vmap(fn, in_axes=(None, 0, None))) for name, fn in allocation.SCHEMES.items()
+    name: jax.jit(jax.vmap(fn, in_axes=(None, 0, None))) for name, fn in schemes.SCHEMES.items()
 }
 
 
@@ -81,11 +84,11 @@ def _states_with_channels(a):
 
 
 def test_unknown_scheme_lists_names():
-    with pytest.raises(ValueError, match="communication.*equal.*greedy"):
-        allocation.get_scheme("nope")
+    with pytest.raises(ValueError, match="equal.*sensing.*communication.*greedy.*full"):
+        schemes.get_scheme("nope")
 
 
-@pytest.mark.parametrize("name", [n for n in allocation.SCHEMES if n != "full"])
+@pytest.mark.parametrize("name", [n for n in schemes.SCHEMES if n != "full"])
 def test_feasible_finite_and_batched(name, batch):
     s, states = batch
     B = np.asarray(_run(name, states, s), np.float64)
@@ -99,12 +102,12 @@ def test_feasible_finite_and_batched(name, batch):
 
 
 def test_rate_is_concave_on_the_rising_branch(x64):
-    """The method's premise (SPEC §3): R is 0 up to the onset b0, then concave up to the peak
+    """The method's premise (model §3.3): R is 0 up to the onset b0, then concave up to the peak
     pk (argmax on [0, B_max]), for channel energies from barely alive to very strong."""
     a = np.geomspace(2.2e4, 1e10, 40)
     state = _states_with_channels(a)
-    branch = jax.jit(allocation._rising_branch, static_argnums=(0, 1, 3, 4))
-    rate, slope = allocation._rate_fns(jax.tree.map(lambda v: v[0], state), _small_scenario(40, 1))
+    branch = jax.jit(rates.rising_branch, static_argnums=(0, 1, 3, 4))
+    rate, slope = rates.rate_fns(jax.tree.map(lambda v: v[0], state), _small_scenario(40, 1))
     for B_max in (20e3, 50e3, 200e3):
         b0, pk = (np.asarray(v) for v in branch(rate, slope, jnp.asarray(B_max), 40, jnp.float64))
         alive = b0 <= B_max
@@ -136,7 +139,9 @@ def _brute_force(a, B_max, n):
     return total.max(), np.abs(np.diff(R, axis=1)).max(axis=1).sum()
 
 
-@pytest.mark.parametrize("K,n", [(2, 20001), (3, 801)])
+@pytest.mark.parametrize(
+    "K,n", [(2, 20001), pytest.param(3, 801, marks=pytest.mark.slow)]  # K = 3: its own compile
+)
 def test_communication_matches_brute_force(K, n, x64):
     rng = np.random.default_rng(K)
     draws = [10 ** rng.uniform(4.5, 8.5, K) for _ in range(5)]
@@ -158,7 +163,7 @@ def test_communication_matches_brute_force(K, n, x64):
 
 def test_communication_beats_every_scheme_on_sum_rate(batch):
     """On the paper scenario no scheme's allocation has a larger sum rate, and the optimum
-    usually switches weak sensors off (SPEC §3)."""
+    usually switches weak sensors off (model §3.3)."""
     s, states = batch
     B_comm = _run("communication", states, s)
     best = np.asarray(_sum_rate(B_comm, states.h2, s))
@@ -176,7 +181,7 @@ def test_weak_channels_leave_budget_unspent(x64):
     states = _states_with_channels(np.tile([3.0e4, 3.5e4], (GRID_STATES, 1)))
     B = _run("communication", jax.tree.map(lambda v: v[:N_DRAWS], states), s)[0]
     assert float(B.sum()) < 0.9 * 100e3
-    rate, slope = allocation._rate_fns(jax.tree.map(lambda v: v[0], states), s)
+    rate, slope = rates.rate_fns(jax.tree.map(lambda v: v[0], states), s)
     R, dR = slope(B)
     np.testing.assert_allclose(np.asarray(dR * B / R), 0.0, atol=1e-5)  # R' = 0: the peaks
     B_g = _run("greedy", states, s)
@@ -197,7 +202,7 @@ def test_expected_cost_fn_matches_posterior_cov(x64):
     @jax.jit
     def compare(B, states):
         def one(b, x):
-            value, value_and_grad = allocation.expected_cost_fn(x, s)
+            value, value_and_grad = greedy.expected_cost_fn(x, s)
             ref = lambda bb: jnp.trace(s.M @ env.posterior_cov(bb, x, s))  # noqa: E731
             return value(b), *value_and_grad(b), jax.vmap(jax.value_and_grad(ref))(b)
 

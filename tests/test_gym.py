@@ -1,4 +1,4 @@
-"""The Gymnasium wrapper of the JAX environment (skipped without gymnasium)."""
+"""The Gymnasium view of the JAX environment (sc3jax.compat.gym; skipped without gymnasium)."""
 
 import warnings
 
@@ -10,7 +10,7 @@ gym = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from sc3jax import paper_scenario  # noqa: E402
-from sc3jax.interop import ENV_ID, INFO_KEYS, SC3GymEnv  # noqa: E402
+from sc3jax.compat.gym import ENV_ID, INFO_KEYS, SC3GymEnv  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -20,6 +20,7 @@ def scenario():
 
 @pytest.mark.parametrize("observation", ["flat", "dict"])
 def test_check_env_passes_without_warnings(scenario, observation):
+    assert gym.spec(ENV_ID).entry_point == "sc3jax.compat.gym:SC3GymEnv"
     env = gym.make(ENV_ID, scenario=scenario, observation=observation)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -1,0 +1,179 @@
+"""The command line (sc3jax.cli): evaluate writes reproducible results, errors name the
+field, list options and grid axes take commas and/or spaces, agent flags are checked
+against --algo's config."""
+
+import json
+
+import pytest
+
+from sc3jax import schemes
+from sc3jax.cli import _list, _parse_grid, build_parser, main
+from sc3jax.evaluation import RESULT_KEYS
+
+
+def test_cli_writes_results_with_config_and_scenario(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    rc = main(["evaluate", "--b-max", "40000", "--schemes", "equal", "sensing",
+               "--episodes", "64", "--seed", "1", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "equal" in text and "sensing" in text and "diverged" in text
+    data = json.loads(out.read_text())
+    assert data["config"]["seed"] == 1 and data["config"]["episodes"] == 64
+    assert data["scenario"]["B_max"] == 40000.0
+    assert set(data["results"]) == {"equal", "sensing"}
+    for res in data["results"].values():
+        assert set(RESULT_KEYS) <= set(res)
+    # The written scenario reproduces the same numbers.
+    scn_file = tmp_path / "s.json"
+    scn_file.write_text(json.dumps(data["scenario"]))
+    rc = main(["evaluate", "--scenario", str(scn_file), "--schemes", "equal",
+               "--episodes", "64", "--seed", "1", "--out", str(tmp_path / "r2.json")])  # fmt: skip
+    again = json.loads((tmp_path / "r2.json").read_text())["results"]["equal"]
+    assert again == data["results"]["equal"]
+
+
+@pytest.mark.parametrize(
+    "argv, field",
+    [
+        (["--b-max", "-5"], "B_max"),
+        (["--schemes", "equal", "bogus"], "bogus"),
+    ],
+)
+def test_cli_errors_name_the_field(argv, field, capsys):
+    assert main(["evaluate", "--episodes", "10", *argv]) == 2
+    assert field in capsys.readouterr().err
+
+
+def test_cli_malformed_scenario_file(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert main(["evaluate", "--scenario", str(bad)]) == 2
+    assert "JSON" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- list options
+
+
+@pytest.mark.parametrize(
+    "tokens",
+    [["equal,greedy", "full"], ["equal", "greedy,full"], ["equal", "greedy", "full"],
+     ["equal,greedy,full"], ["equal, greedy,", ",full"]],
+)  # fmt: skip
+def test_list_options_take_commas_and_spaces(tokens):
+    assert _list(tokens) == ["equal", "greedy", "full"]
+    args = build_parser().parse_args(["evaluate", "--schemes", *tokens])
+    assert _list(args.schemes) == ["equal", "greedy", "full"]
+
+
+def test_default_scheme_lists_are_the_registry():
+    parser = build_parser()
+    assert parser.parse_args(["evaluate"]).schemes == list(schemes.scheme_names())
+    assert parser.parse_args(["train"]).baselines == list(schemes.scheme_names())
+
+
+def _grid(argv):
+    args = build_parser().parse_args(["sweep", *argv])
+    return _parse_grid([t for group in args.grid for t in group])
+
+
+def test_grid_values_take_commas_and_spaces():
+    want = {"B_max": (20e3, 50e3)}
+    assert _parse_grid(["B_max=20e3", "50e3"]) == want
+    assert _parse_grid(["B_max=20e3,50e3"]) == want
+    assert _grid(["--grid", "B_max=20e3", "50e3"]) == want
+    assert _grid(["--grid", "B_max=20e3,50e3"]) == want
+    two = {"B_max": (20e3, 50e3), "system": ("paper", "phi2")}
+    assert _grid(["--grid", "B_max=20e3", "50e3", "--grid", "system=paper,phi2"]) == two
+    assert _grid(["--grid", "B_max=20e3,", "50e3", "system=paper", "phi2"]) == two
+    for bad in (["20e3"], ["=1"], ["B_max="]):
+        with pytest.raises(ValueError, match="--grid"):
+            _parse_grid(bad)
+
+
+# --------------------------------------------------------------------------- agent flags
+
+
+@pytest.mark.parametrize(
+    ("algo", "flag", "value"),
+    [("sac", "--policy-delay", "3"), ("td3", "--ent-coef", "0.1"), ("ppo", "--tau", "0.01"),
+     ("sac", "--normalize-obs", None)],
+)  # fmt: skip
+def test_flag_of_another_agent_exits_2_naming_it(tmp_path, capsys, algo, flag, value):
+    argv = ["train", "--algo", algo, flag, *([value] if value else []), "--out", str(tmp_path)]
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and flag in lines[0], captured.err
+    assert not (tmp_path / "checkpoint").exists()
+
+
+def test_bad_field_value_and_preset_exit_2(tmp_path, capsys):
+    assert main(["train", "--algo", "td3", "--policy-delay", "0", "--out", str(tmp_path)]) == 2
+    assert "TD3Config.policy_delay" in capsys.readouterr().err
+    assert main(["train", "--algo", "sac", "--preset", "paper", "--out", str(tmp_path)]) == 2
+    assert "preset" in capsys.readouterr().err
+
+
+def test_agent_flags_build_the_config():
+    from sc3jax.cli import _agent_config
+
+    parser = build_parser()
+    args = parser.parse_args(["train", "--algo", "td3", "--policy-delay", "3",
+                              "--learning-rate", "5e-4", "--preset", "tuned"])  # fmt: skip
+    config = _agent_config(args)
+    assert type(config).__name__ == "TD3Config"
+    assert (config.policy_delay, config.learning_rate, config.reward) == (3, 5e-4, "expected")
+    args = parser.parse_args(["train", "--no-normalize-obs", "--ent-coef", "0.01"])
+    config = _agent_config(args)  # ppo, tuned by default
+    assert type(config).__name__ == "PPOConfig" and config.reward == "expected"
+    assert config.normalize_obs is False and config.ent_coef == 0.01
+    args = parser.parse_args(["train", "--algo", "sac", "--ent-coef", "0.2"])
+    assert _agent_config(args).ent_coef == 0.2
+    args = parser.parse_args(["train", "--algo", "sac", "--target-entropy", "-2"])
+    assert _agent_config(args).target_entropy == -2.0  # a str-or-number field, as a number
+    args = parser.parse_args(["train", "--algo", "sac", "--target-entropy", "auto"])
+    assert _agent_config(args).target_entropy == "auto"
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="package bug: a flag shared by several agents takes the first agent's type "
+    "(--ent-coef: PPO's float), so SAC's documented --ent-coef auto is rejected by argparse",
+)
+def test_sac_ent_coef_auto_flag():
+    from sc3jax.cli import _agent_config
+
+    args = build_parser().parse_args(["train", "--algo", "sac", "--ent-coef", "auto"])
+    assert _agent_config(args).ent_coef == "auto"
+
+
+# --------------------------------------------------------------------------- train
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["ppo", "td3"])
+def test_train_writes_checkpoint_metrics_and_evaluation(tmp_path, capsys, algo):
+    """`sc3jax train` end to end on a tiny budget: two seeds, a checkpoint that loads, the
+    metrics CSV, the learning curve and evaluation.json naming the agent and its config."""
+    from sc3jax.agents import checkpoint
+
+    budget = {"ppo": ["--total-steps", "64", "--num-steps", "32", "--minibatch-size", "32",
+                      "--epochs", "1"],
+              "td3": ["--total-steps", "100", "--log-every", "50", "--batch-size", "16",
+                      "--learning-starts", "20"]}[algo]  # fmt: skip
+    out = tmp_path / algo
+    argv = ["train", "--algo", algo, *budget, "--seeds", "2", "--episodes", "4",
+            "--baselines", "equal", "--b-max", "40000", "--quiet", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert "drl_seed1" in capsys.readouterr().out
+    for name in ("metrics.csv", "learning_curve.png", "evaluation.json"):
+        assert (out / name).is_file(), name
+    data = json.loads((out / "evaluation.json").read_text())
+    assert data["config"]["agent"] == algo and data["config"]["preset"] == "tuned"
+    assert data["config"]["agent_config"]["reward"] == "expected"
+    assert set(data["results"]) == {"drl", "drl_seed0", "drl_seed1", "equal"}
+    state, config, scenario = checkpoint.load(out / "checkpoint")
+    assert type(config).__name__ == f"{algo.upper()}Config" and float(scenario.B_max) == 40e3
+    # header + 2 seeds x 2 records (PPO: 64 / 32 updates; TD3: 100 / 50 logging cycles)
+    assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 2 * 2
