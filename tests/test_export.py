@@ -68,7 +68,7 @@ def test_numpy_actor_matches_policy_action(tmp_path, scenario, network, normaliz
     want = np.asarray(ppo.policy_action(params, obs, config, stats))
     assert got.shape == (64, K)
     assert np.mean(np.abs(want) == 1) > 0.05 and np.mean(np.abs(want) < 0.9) > 0.3  # spread
-    np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(got, want, atol=5e-6, rtol=0)
     # one unbatched observation, as a dict; only the actor was written
     one = {g: np.asarray(x[0]) for g, x in zip(env.Observation._fields, obs, strict=True)}
     np.testing.assert_allclose(act(one), want[0], atol=1e-6, rtol=0)

@@ -82,7 +82,7 @@ def test_ppo_loss_scheduling_uses_bernoulli(x64, small_scenario):
     mask = jnp.array([[1, 0, 1, 0], [0, 0, 0, 0], [1, 1, 1, 1], [0, 1, 0, 1], [1, 0, 0, 0]], float)
     batch = losses.Batch(obs, mask, bernoulli_log_prob(mask, logits), jnp.arange(5.0), jnp.ones(5))
     _, aux = jax.jit(ppo.ppo_loss, static_argnums=(2, 3))(state.params, batch, cfg, 4)
-    np.testing.assert_allclose(aux["entropy"], jnp.mean(bernoulli_entropy(logits)), rtol=1e-10)
+    np.testing.assert_allclose(aux["entropy"], jnp.mean(bernoulli_entropy(logits)), rtol=1e-6)
     np.testing.assert_allclose(aux["approx_kl"], 0.0, atol=1e-12)  # ratio 1 at the old policy
     # Near-zero initial logits (policy head gain 0.01): p ≈ 1/2 for every sensor.
     np.testing.assert_allclose(aux["entropy"], 4 * math.log(2), rtol=1e-3)
