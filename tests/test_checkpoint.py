@@ -2,6 +2,7 @@
 state and the same actions, for one agent and a seed batch; format 1 (PPO) still loads."""
 
 import dataclasses
+import functools
 import json
 
 import jax
@@ -58,8 +59,14 @@ def _assert_same_state(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def _act(state, config, obs):
+    return agents.make_actor(state, config)(obs)
+
+
 def _actions(state, config, obs):
-    return np.asarray(jax.jit(agents.make_actor(state, config))(obs))
+    """The deterministic actions (one compiled program per config and state structure)."""
+    return np.asarray(_act(state, config, obs))
 
 
 @pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
@@ -83,9 +90,10 @@ def test_round_trip(tmp_path, scenario, obs, algo):
 def test_seed_batch_round_trip(tmp_path, scenario, obs):
     config = CONFIGS["ppo"]
     spec = agents.spec_of(config)
-    keys = jax.random.split(jax.random.key(2), 2)
-    batch = jax.jit(jax.vmap(lambda k: spec.init_state(k, scenario, config)))(keys)
-    batch = _perturbed(batch, 2)
+    # built as `checkpoint.load` builds its template (vmap over split legacy keys, op by op),
+    # so that load reuses the compiled operations
+    keys = jax.random.split(jax.random.PRNGKey(2), 2)
+    batch = _perturbed(jax.vmap(lambda k: spec.init_state(k, scenario, config))(keys), 2)
     assert agents.num_agents(batch) == 2
     path = checkpoint.save(tmp_path / "batch", batch, config, scenario)
     assert json.loads((path / "meta.json").read_text())["batch"] == 2

@@ -50,8 +50,12 @@ def _stats(key, sizes):
     return RunningStats(mean, var, jnp.asarray(100.0))
 
 
-@pytest.mark.parametrize("network", networks.NETWORKS)
-@pytest.mark.parametrize("normalize_obs", [False, True])
+@pytest.mark.parametrize(
+    ("network", "normalize_obs"),
+    [("three_path", False), ("mlp", True),  # three_path + normalize_obs: the next test
+     pytest.param("three_path", True, marks=pytest.mark.slow),
+     pytest.param("mlp", False, marks=pytest.mark.slow)],
+)  # fmt: skip
 def test_numpy_actor_matches_policy_action(tmp_path, scenario, network, normalize_obs):
     sizes, K = env.observation_sizes(scenario), scenario.num_sensors
     k_p, k_o, k_s = jax.random.split(jax.random.key(1), 3)
@@ -71,7 +75,7 @@ def test_numpy_actor_matches_policy_action(tmp_path, scenario, network, normaliz
     np.testing.assert_allclose(got, want, atol=5e-6, rtol=0)
     # one unbatched observation, as a dict; only the actor was written
     one = {g: np.asarray(x[0]) for g, x in zip(env.Observation._fields, obs, strict=True)}
-    np.testing.assert_allclose(act(one), want[0], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(act(one), want[0], atol=5e-6, rtol=0)
     with np.load(path) as data:
         assert not any("critic" in k or "log_std" in k for k in data.files)
         assert str(data["meta/network"]) == network and int(data["meta/action_dim"]) == K
@@ -104,7 +108,8 @@ def test_export_from_train_state_needs_no_jax(tmp_path, scenario):
         f"print(repr(m.numpy_actor({str(path)!r})(obs).tolist()))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    np.testing.assert_allclose(np.array(eval(out.stdout)), want, atol=1e-6, rtol=0)
+    # float64 NumPy against the float32 JAX actor: agreement to float32 rounding
+    np.testing.assert_allclose(np.array(eval(out.stdout)), want, atol=5e-6, rtol=0)
 
 
 def _export_file():

@@ -83,11 +83,12 @@ def test_train_states_have_no_none_fields(small_scenario):
         "sac": agents.SACConfig(total_steps=200, log_every=100),
         "td3": agents.TD3Config(total_steps=200, log_every=100),
     }
+    # the structure is all this needs: traced abstractly (shapes and dtypes), not compiled
+    inits = {"sac": sac.init_state, "td3": td3.init_state}
     states = {
-        "sac": jax.jit(sac.init_state, static_argnums=2)(
-            jax.random.key(0), small_scenario, configs["sac"]),
-        "td3": jax.jit(td3.init_state, static_argnums=2)(
-            jax.random.key(0), small_scenario, configs["td3"]),
+        name: jax.eval_shape(lambda k, s, name=name: inits[name](k, s, configs[name]),
+                             jax.random.key(0), small_scenario)
+        for name in inits
     }  # fmt: skip
     for name, state in states.items():
         leaves = jax.tree.leaves(state, is_leaf=lambda x: x is None)
@@ -95,7 +96,7 @@ def test_train_states_have_no_none_fields(small_scenario):
         for field in dataclasses.fields(state.learner):
             assert getattr(state.learner, field.name) is not None, (name, field.name)
         assert state.params is state.learner.actor_params
-        assert int(state.buffer.obs.channel.shape[0]) == configs[name].capacity == 200
+        assert state.buffer.obs.channel.shape == (configs[name].capacity, 4) == (200, 4)
     assert type(states["sac"].learner) is sac.SACLearner
     assert type(states["td3"].learner) is td3.TD3Learner
     assert sac.SACLearner is not td3.TD3Learner

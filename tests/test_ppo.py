@@ -384,6 +384,7 @@ LEARN = ppo.PPOConfig(
 )  # fmt: skip
 
 
+@pytest.mark.slow  # ~1 min: a 10k-step run (the tiny runs above check the trainer's pieces)
 def test_learning_beats_random_and_equal_and_cost_falls(small_scenario):
     s = small_scenario
     state, m = agents.train(jax.random.key(0), s, LEARN, agents.FAST_COMPILE)

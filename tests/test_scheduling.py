@@ -88,6 +88,7 @@ def test_ppo_loss_scheduling_uses_bernoulli(x64, small_scenario):
     np.testing.assert_allclose(aux["entropy"], 4 * math.log(2), rtol=1e-3)
 
 
+@pytest.mark.slow  # its own rollout program; the scheduling step: tests/test_wrappers.py
 def test_rollout_actions_are_masks(small_scenario):
     cfg = ppo.PPOConfig(total_steps=64, num_envs=4, num_steps=16, minibatch_size=64,
                         action="scheduling")  # fmt: skip

@@ -101,6 +101,7 @@ def test_feasible_finite_and_batched(name, batch):
 # ------------------------------------------------------------------------ communication
 
 
+@pytest.mark.slow  # float64 compilation of the rising-branch search
 def test_rate_is_concave_on_the_rising_branch(x64):
     """The method's premise (model §3.3): R is 0 up to the onset b0, then concave up to the peak
     pk (argmax on [0, B_max]), for channel energies from barely alive to very strong."""
@@ -140,8 +141,9 @@ def _brute_force(a, B_max, n):
 
 
 @pytest.mark.parametrize(
-    "K,n", [(2, 20001), pytest.param(3, 801, marks=pytest.mark.slow)]  # K = 3: its own compile
+    "K,n", [(2, 20001), (3, 801)]
 )
+@pytest.mark.slow  # float64 compilations of communication for K = 2 and 3
 def test_communication_matches_brute_force(K, n, x64):
     rng = np.random.default_rng(K)
     draws = [10 ** rng.uniform(4.5, 8.5, K) for _ in range(5)]
@@ -173,6 +175,7 @@ def test_communication_beats_every_scheme_on_sum_rate(batch):
     assert np.mean(np.sum(np.asarray(B_comm) == 0, axis=1) >= 1) > 0.5
 
 
+@pytest.mark.slow  # float64 compilations of communication and greedy for K = 2
 def test_weak_channels_leave_budget_unspent(x64):
     """Sensors that all peak below B_max: both communication and greedy stop at the peaks
     rather than push the rates down past them."""
@@ -193,6 +196,7 @@ def test_weak_channels_leave_budget_unspent(x64):
 # ------------------------------------------------------------------------ greedy
 
 
+@pytest.mark.slow  # float64 compilation of the objective, its gradient and the reference
 def test_expected_cost_fn_matches_posterior_cov(x64):
     s = paper_scenario()
     states = _states(jax.random.PRNGKey(5), s, 32)
@@ -225,6 +229,7 @@ def test_greedy_never_worse_than_equal(batch):
     assert np.mean(f_greedy < f_equal * (1 - 1e-3)) > 0.5
 
 
+@pytest.mark.slow  # its own float64 compilations of greedy and of a 4001-point grid
 def test_greedy_matches_grid_search_k2(x64):
     line = jnp.linspace(0.0, 1.0, 4001)[:, None] * jnp.asarray([1.0, -1.0]) + jnp.asarray([0, 1])
 

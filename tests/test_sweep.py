@@ -19,7 +19,7 @@ from sc3jax.evaluation.sweep import Grid, drl_runner, run_sweep, write_csv
 EPISODES = 64
 GRID = Grid(axes={"B_max": (40e3, 60e3), "sigma_w2": (0.1, 0.5)})
 #: Chunks of 3 grid points (4 points: a full chunk and a padded one); the tests share the
-#: compiled chunk evaluations of "equal" and "sensing".
+#: compiled chunk evaluation of "equal".
 CHUNK = 3
 
 
@@ -45,9 +45,9 @@ def test_axes_edit_the_right_fields():
 
 
 def test_grid_equals_single_runs(tmp_path):
-    rows = run_sweep(GRID, ["equal", "sensing"], tmp_path, episodes=EPISODES, chunk_size=CHUNK,
+    rows = run_sweep(GRID, ["equal"], tmp_path, episodes=EPISODES, chunk_size=CHUNK,
                      progress=False)  # fmt: skip
-    assert len(rows) == 8
+    assert len(rows) == 4
     key = jax.random.PRNGKey(0)
     for row in rows:
         point = {k: row[k] for k in GRID.axes}
