@@ -84,6 +84,13 @@ def run_cost_figure(fig: CostFigure, argv: Sequence[str] | None = None) -> dict[
     print(f"{fig.description}: mean LQR cost per cycle ± 95% CI over {b['episodes']} episodes")
     print(tables.cost_table(shown, fig.x, spec.schemes, x_label=fig.table_label or fig.x,
                             x_transform=fig.x_transform))  # fmt: skip
+    if "prescient" in spec.schemes:
+        paths["gap_png"] = out / f"{fig.name}_gap.png"
+        plotting.plot_gap(shown, fig.x, paths["gap_png"], xlabel=fig.xlabel,
+                          title=f"gap to the prescient bound\n({budget_note(b)})",
+                          x_transform=fig.x_transform, logx=fig.logx)  # fmt: skip
+        print(tables.gap_table(shown, fig.x, spec.schemes, x_label=fig.table_label or fig.x,
+                               x_transform=fig.x_transform))  # fmt: skip
     config = _finish(args, clock, out, fig.name, result, spec)
     print(f"wrote {out}/{fig.name}.{{csv,png,json}} in {config['wall_seconds']:.1f} s "
           f"(sweep {result.seconds:.1f} s)")  # fmt: skip

@@ -17,10 +17,12 @@ LABELS = {
     "sensing": "Sensing-based",
     "communication": "Communication-based",
     "greedy": "Greedy (myopic)",
+    "mpc": "MPC (receding horizon)",
+    "prescient": "Prescient (non-causal bound)",
     "full": "Full bandwidth (reference)",
     "scheduling": "DRL scheduling",
 }
-MARKERS = dict(zip(LABELS, "os^vDx*", strict=True))
+MARKERS = dict(zip(LABELS, "os^vDPXx*", strict=True))
 #: Size of a one-panel figure, inches (two panels: twice as wide, less a margin).
 ONE_PANEL = (6, 4.2)
 TWO_PANELS = (11, 4.2)
@@ -90,6 +92,31 @@ def plot_lines(
     draw_lines(ax, rows, x, y, x_transform=x_transform, group=group, err=err, labels=labels,
                markers=markers)  # fmt: skip
     finish_axes(ax, xlabel, ylabel, title, logx=logx, logy=logy)
+    save(fig, path)
+
+
+def gap_rows(rows: Sequence[dict], x: str, reference: str = "prescient") -> list[dict]:
+    """Rows of every other scheme with `gap` = cost / reference cost − 1 at the same x
+    (the gap to the bound), and its CI from the scheme's own cost CI."""
+    ref = {r[x]: r for r in rows if r["scheme"] == reference}
+    out = []
+    for r in rows:
+        b = ref.get(r[x])
+        if r["scheme"] != reference and b is not None and b["cost_mean"] > 0:
+            gap = r["cost_mean"] / b["cost_mean"] - 1
+            out.append({**r, "gap": gap, "gap_ci95": r["cost_ci95"] / b["cost_mean"]})
+    return out
+
+
+def plot_gap(
+    rows: Sequence[dict], x: str, path: Path, *, xlabel: str, title: str = "",
+    x_transform: Callable[[float], float] = float, logx: bool = False,
+) -> None:  # fmt: skip
+    """Every scheme's relative gap to the `prescient` bound vs `x` (log y)."""
+    fig, ax = new_figure()
+    gaps = [r for r in gap_rows(rows, x) if r["scheme"] != "full"]
+    draw_lines(ax, gaps, x, "gap", x_transform=x_transform, err="gap_ci95")
+    finish_axes(ax, xlabel, "cost / prescient cost − 1", title, logx=logx, logy=True)
     save(fig, path)
 
 

@@ -75,7 +75,10 @@ def output_paths(out: Path, name: str) -> dict[str, Path]:
 
 
 def write_json(path: Path, payload: dict) -> None:
-    path.write_text(json.dumps(payload, indent=1, default=float))
+    """Write `payload` as JSON atomically (temporary file, then rename)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=1, default=float))
+    tmp.replace(path)
 
 
 def load_average() -> list[float] | None:

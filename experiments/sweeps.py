@@ -30,7 +30,7 @@ from sc3jax import paper_scenario
 from sc3jax.evaluation.sweep import Grid, drl_runner, run_sweep, write_csv
 
 #: Schemes of every cost figure (model §5).
-COST_SCHEMES = ("drl", "equal", "sensing", "communication", "greedy", "full")
+COST_SCHEMES = ("drl", "equal", "sensing", "communication", "greedy", "mpc", "prescient", "full")
 #: Metric columns that must be numbers (never NaN) in every CSV row.
 METRICS = ("cost_mean", "cost_ci95", "state_cost", "input_cost", "throughput", "diverged")
 

@@ -84,12 +84,12 @@ def cost_table(
 ) -> str:
     """Per x value: each scheme's mean cost ± 95% CI (and diverged share); with `verdict`,
     whether drl beats sensing and communication (lower mean; '*' where the CIs do not
-    overlap) and drl's relative gap to greedy and to full."""
+    overlap) and drl's relative gap to greedy and to the prescient bound."""
     by, xs = _by_point(rows, x)
     width = 32
     header = f"{x_label:>12}" + "".join(f"{s:>{width}}" for s in schemes)
     if verdict:
-        header += f"{'drl<sens':>10}{'drl<comm':>10}{'vs greedy':>11}{'vs full':>10}"
+        header += f"{'drl<sens':>10}{'drl<comm':>10}{'vs greedy':>11}{'vs bound':>10}"
     lines = [header, "-" * len(header)]
     for xv in xs:
         line = f"{x_transform(xv):>12.4g}"
@@ -106,10 +106,33 @@ def cost_table(
                 beats = drl["cost_mean"] < o["cost_mean"]
                 sure = drl["cost_mean"] + drl["cost_ci95"] < o["cost_mean"] - o["cost_ci95"]
                 line += f"{('yes' + ('*' if sure else '')) if beats else 'no':>10}"
-            for other, w in (("greedy", 11), ("full", 10)):
+            for other, w in (("greedy", 11), ("prescient", 10)):
                 o = by.get((xv, other))
                 gap = (drl["cost_mean"] / o["cost_mean"] - 1) if o and o["cost_mean"] else None
                 line += f"{f'{gap:+.1%}' if gap is not None else '-':>{w}}"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def gap_table(
+    rows: Sequence[dict], x: str, schemes: Sequence[str], *, x_label: str,
+    x_transform: Callable[[float], float] = float, reference: str = "prescient",
+) -> str:  # fmt: skip
+    """Per x value: each scheme's relative gap to the `reference` bound, cost / bound − 1."""
+    by, xs = _by_point(rows, x)
+    shown = [s for s in schemes if s not in (reference, "full")]
+    header = f"{x_label:>12}" + "".join(f"{s:>15}" for s in shown)
+    lines = [f"gap to the {reference} bound (cost / bound cost − 1)", header, "-" * len(header)]
+    for xv in xs:
+        b = by.get((xv, reference))
+        line = f"{x_transform(xv):>12.4g}"
+        for s in shown:
+            r = by.get((xv, s))
+            if r is None or b is None or not b["cost_mean"] > 0:
+                line += f"{'-':>15}"
+                continue
+            gap = r["cost_mean"] / b["cost_mean"] - 1
+            line += f"{gap:>+15.1%}"
         lines.append(line)
     return "\n".join(lines)
 

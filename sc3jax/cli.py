@@ -200,7 +200,11 @@ def cmd_train(args: argparse.Namespace) -> int:
                  episodes=args.episodes, name=f"drl_seed{i}")
         for i in range(args.seeds)
     ]  # fmt: skip
-    baselines = [evaluate(scenario, n, eval_key, episodes=args.episodes) for n in args.baselines]
+    # a prescient bound also starts from the sequences of the agents just trained
+    trained = tuple(agents.as_scheme(agents.select_agent(states, i), config)
+                    for i in range(args.seeds))  # fmt: skip
+    baselines = [evaluate(scenario, _with_agents(n, trained), eval_key, episodes=args.episodes,
+                          name=n) for n in args.baselines]  # fmt: skip
     results = [pooled("drl", seeds), *seeds, *baselines]
     _plot_learning_curve(out / "learning_curve.png", metrics, baselines, args.algo)
     title = (f"{args.algo} ({args.preset}), B_max = {float(scenario.B_max) / 1e3:g} kHz, "
@@ -218,6 +222,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     _write_json(str(out / "evaluation.json"), run_config, scenario, results, reference)
     print(f"wrote {out}/: checkpoint/, metrics.csv, learning_curve.png, evaluation.json")
     return 0
+
+
+def _with_agents(name: str, trained: tuple) -> Any:
+    """Scheme `name`; a `prescient` bound gets the trained agents among its starts."""
+    from sc3jax.schemes import bind
+    from sc3jax.schemes.prescient import Prescient
+
+    bound = bind(name)
+    return bound.replace(params=trained) if isinstance(bound.factory, Prescient) else bound
 
 
 def _parse_grid(tokens: list[str]) -> dict[str, tuple]:
@@ -302,8 +315,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", metavar="FILE", help="scenario JSON (default: paper default)")
     p.add_argument("--b-max", type=float, metavar="HZ", help="override the bandwidth budget")
-    p.add_argument("--system", default="paper", choices=SYSTEMS,
-                   help="built-in system when no --scenario is given (default: %(default)s)")
+    p.add_argument(
+        "--system",
+        default="paper",
+        choices=SYSTEMS,
+        help="built-in system when no --scenario is given (default: %(default)s)",
+    )
     p.add_argument("--scenario-seed", type=int, default=0,
                    help="seed of the sensor positions and P1 of the built-in scenario "
                         "(default: %(default)s)")  # fmt: skip
@@ -352,15 +369,20 @@ def _add_list_arg(p: argparse.ArgumentParser, flag: str, default: list[str], hel
 
 
 def _add_paired_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--paired-vs", default="greedy", metavar="NAME",
-                   help="reference scheme of the paired differences (same draws, 95%% CI); "
-                        "skipped when it is not evaluated; '' for none (default: %(default)s)")
+    p.add_argument(
+        "--paired-vs",
+        default="greedy",
+        metavar="NAME",
+        help="reference scheme of the paired differences (same draws, 95%% CI); "
+        "skipped when it is not evaluated; '' for none (default: %(default)s)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The `sc3jax` argument parser (choices and agent flags from the registries)."""
-    parser = argparse.ArgumentParser(prog="sc3jax", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="sc3jax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     schemes = list(scheme_names())
 
@@ -394,8 +416,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--grid", action="append", nargs="+", default=[], metavar="NAME=V1,V2",
                     help="a grid axis (repeatable; values by commas or spaces); names: "
                          + ", ".join(axes))  # fmt: skip
-    sw.add_argument("--grid-file", metavar="FILE.toml",
-                    help="TOML with an [axes] table (and optional schemes, system, overrides)")
+    sw.add_argument(
+        "--grid-file",
+        metavar="FILE.toml",
+        help="TOML with an [axes] table (and optional schemes, system, overrides)",
+    )
     _add_list_arg(sw, "--schemes", schemes, "registered schemes and/or drl")
     sw.add_argument("--episodes", type=int, default=1000, help="default: %(default)s")
     sw.add_argument("--seed", type=int, default=0, help="default: %(default)s")

@@ -54,7 +54,7 @@ def test_interface(benv, scenario):
 
 
 def test_expected_reward(scenario):
-    """"expected" is −scale·(tr(SV) + tr(M P_t)), as for every sc3jax trainer (the metric
+    """ "expected" is −scale·(tr(SV) + tr(M P_t)), as for every sc3jax trainer (the metric
     expected_cost is tr(M P_t) alone)."""
     e = SC3BraxEnv(scenario, reward="expected", reward_scale=0.1)
     s = e.step(e.reset(jax.random.PRNGKey(1)), jnp.zeros(scenario.num_sensors))

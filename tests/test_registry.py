@@ -26,7 +26,15 @@ def scheme_registry():
 
 
 def test_builtin_schemes_in_table_order():
-    assert schemes.scheme_names() == ("equal", "sensing", "communication", "greedy", "full")
+    assert schemes.scheme_names() == (
+        "equal",
+        "sensing",
+        "communication",
+        "greedy",
+        "mpc",
+        "prescient",
+        "full",
+    )
     assert tuple(schemes.SCHEMES) == schemes.scheme_names()
     assert schemes.get_scheme("greedy") is schemes.greedy.greedy
     assert schemes.get_scheme("equal") is schemes.baselines.equal

@@ -67,9 +67,7 @@ def test_bernoulli_log_prob_and_entropy(x64):
     np.testing.assert_allclose(bernoulli_entropy(jnp.zeros(4)), 4 * math.log(2), rtol=1e-12)
     # Batched over leading axes, stable at large logits.
     big = jnp.array([[50.0, -50.0]])
-    np.testing.assert_allclose(
-        bernoulli_log_prob(jnp.array([[1.0, 0.0]]), big), 0.0, atol=1e-12
-    )
+    np.testing.assert_allclose(bernoulli_log_prob(jnp.array([[1.0, 0.0]]), big), 0.0, atol=1e-12)
     assert np.all(np.isfinite(bernoulli_log_prob(jnp.array([[0.0, 1.0]]), big)))
     assert bernoulli_entropy(big).shape == (1,)
 
@@ -100,9 +98,7 @@ def test_rollout_actions_are_masks(small_scenario):
     assert a.shape == (16, 4, 4) and set(np.unique(a)) <= {0.0, 1.0}
     assert 0.3 < a.mean() < 0.7  # p ≈ 1/2 at init
     logits = _logits(state.params, traj.obs, cfg)
-    np.testing.assert_allclose(
-        traj.log_prob, bernoulli_log_prob(traj.action, logits), rtol=1e-5
-    )
+    np.testing.assert_allclose(traj.log_prob, bernoulli_log_prob(traj.action, logits), rtol=1e-5)
     assert np.all(np.isfinite(np.asarray(traj.cost)))
 
 

@@ -88,7 +88,10 @@ def test_unknown_scheme_lists_names():
         schemes.get_scheme("nope")
 
 
-@pytest.mark.parametrize("name", [n for n in schemes.SCHEMES if n != "full"])
+PLANNERS = ("mpc", "prescient")  # tests/test_planners.py
+
+
+@pytest.mark.parametrize("name", [n for n in schemes.SCHEMES if n not in ("full", *PLANNERS)])
 def test_feasible_finite_and_batched(name, batch):
     s, states = batch
     B = np.asarray(_run(name, states, s), np.float64)
@@ -140,9 +143,7 @@ def _brute_force(a, B_max, n):
     return total.max(), np.abs(np.diff(R, axis=1)).max(axis=1).sum()
 
 
-@pytest.mark.parametrize(
-    "K,n", [(2, 20001), (3, 801)]
-)
+@pytest.mark.parametrize("K,n", [(2, 20001), (3, 801)])
 @pytest.mark.slow  # float64 compilations of communication for K = 2 and 3
 def test_communication_matches_brute_force(K, n, x64):
     rng = np.random.default_rng(K)

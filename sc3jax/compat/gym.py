@@ -165,4 +165,3 @@ class SC3GymEnv(gym.Env):
 
 if ENV_ID not in gym.registry:
     gym.register(ENV_ID, entry_point="sc3jax.compat.gym:SC3GymEnv")
-

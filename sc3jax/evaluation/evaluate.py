@@ -18,15 +18,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sc3jax.loop import env
 from sc3jax.loop.scenario import Scenario
-from sc3jax.schemes.registry import BoundScheme, Scheme, bind
+from sc3jax.schemes.episode import run_episode
+from sc3jax.schemes.registry import BoundScheme, Scheme, bind, episode_scheme
 
 Array = jax.Array
 
@@ -42,45 +43,34 @@ RESULT_KEYS = (
 )
 
 
-#: Salt folded into each cycle's key to make the key a scheme may use: a fixed constant,
-#: so a stochastic scheme's draws are independent of the environment's noise and the
-#: same for every scheme evaluated on the same key (model §1.13).
-SCHEME_KEY_SALT = 0x5C3
-
-
-def _scheme_key(step_key: Array) -> Array:
-    """The key a scheme may use in a cycle, independent of the environment's noise."""
-    return jax.random.fold_in(step_key, SCHEME_KEY_SALT)
-
-
 def rollout(key: Array, scenario: Scenario, scheme: Scheme) -> dict[str, Array]:
-    """One full-horizon episode; per-episode means of the model §1.8 metrics.
+    """One full-horizon episode (`schemes.episode.run_episode`); per-episode means of the
+    model §1.8 metrics.
 
     Returns per-cycle means over the episode of cost, state_cost, input_cost,
     throughput (total bits per cycle, Σ_k D_k), bandwidth_share (K,) = B_k/B_max,
     expected_cost (tr(M P_t)), plus `diverged` and `finite` flags.
     """
-    k_reset, k_steps = jax.random.split(key)
-    state, _ = env.reset(k_reset, scenario)
-
-    def cycle(state: env.EnvState, k: Array) -> tuple[env.EnvState, dict[str, Array]]:
-        B = scheme(_scheme_key(k), state, scenario)
-        state, _, _, _, info = env.step_bandwidth(k, state, B, scenario)
-        out = {name: info[name] for name in ("cost", "state_cost", "input_cost", "expected_cost")}
-        out["throughput"] = jnp.sum(info["throughput"])
-        out["bandwidth_share"] = B / scenario.B_max
-        return state, out
-
-    state, per_cycle = jax.lax.scan(cycle, state, jax.random.split(k_steps, scenario.horizon))
+    state, info = run_episode(key, scenario, scheme)
+    per_cycle = {name: info[name] for name in ("cost", "state_cost", "input_cost", "expected_cost")}
+    per_cycle["throughput"] = jnp.sum(info["throughput"], axis=-1)
+    per_cycle["bandwidth_share"] = info["bandwidth"] / scenario.B_max
     means = jax.tree.map(lambda a: jnp.mean(a, axis=0), per_cycle)
     finite = jnp.all(jnp.isfinite(per_cycle["cost"]))
     return {**means, "diverged": state.diverged | ~finite, "finite": finite}
 
 
-def episode_metrics(scenario: Scenario, scheme: Scheme, key: Array, episodes: int) -> dict:
-    """Per-episode metrics of `episodes` episodes, vmapped (pure; jit/vmap over scenarios)."""
+def episode_metrics(
+    scenario: Scenario, scheme: Scheme | BoundScheme, key: Array, episodes: int
+) -> dict:
+    """Per-episode metrics of `episodes` episodes, vmapped (pure; jit/vmap over scenarios).
+
+    A non-causal `BoundScheme` (the `prescient` bound) makes its scheme from each episode's
+    key (`schemes.registry.episode_scheme`); every other scheme is the same in all episodes.
+    """
+    bound = bind(scheme)
     keys = jax.random.split(key, episodes)
-    return jax.vmap(rollout, in_axes=(0, None, None))(keys, scenario, scheme)
+    return jax.vmap(lambda k: rollout(k, scenario, episode_scheme(bound, k, scenario)))(keys)
 
 
 def summarize(metrics: dict[str, Array]) -> dict[str, Array]:
@@ -126,12 +116,12 @@ class EvalResult:
 
 
 def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
-    metrics = episode_metrics(scenario, bound.scheme, key, episodes)
+    metrics = episode_metrics(scenario, bound, key, episodes)
     return summarize(metrics), metrics["cost"]
 
 
 def _summary(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
-    return summarize(episode_metrics(scenario, bound.scheme, key, episodes))
+    return summarize(episode_metrics(scenario, bound, key, episodes))
 
 
 @functools.partial(jax.jit, static_argnames=("episodes", "stacked"))
@@ -194,6 +184,27 @@ def evaluate(
     return _result(bound.name, summary, episode_cost, episodes)
 
 
+def evaluate_timed(
+    scenario: Scenario,
+    scheme: str | Scheme | BoundScheme,
+    key: Array,
+    episodes: int = 1000,
+    name: str = "",
+) -> tuple[EvalResult, float, float]:
+    """`evaluate`, compiled ahead of time: (result, compile seconds, run seconds), so that a
+    scheme's time per cycle (run seconds / (episodes · horizon), all episodes vmapped) is
+    measured without its compilation."""
+    check_episodes(episodes)
+    bound = bind(scheme, name)
+    start = time.perf_counter()
+    compiled = _evaluate_jit.lower(scenario, bound, key, episodes=episodes, stacked=False).compile()
+    compiled_at = time.perf_counter()
+    summary, episode_cost = jax.block_until_ready(compiled(scenario, bound, key))
+    done = time.perf_counter()
+    result = _result(bound.name, summary, episode_cost, episodes)
+    return result, compiled_at - start, done - compiled_at
+
+
 def evaluate_stacked(
     scenarios: Scenario, scheme: str | Scheme | BoundScheme, key: Array, episodes: int
 ) -> dict[str, Array]:
@@ -254,7 +265,7 @@ class PairedDifference:
 
     @property
     def verdict(self) -> str:
-        """"beats", "trails" or "ties" the reference (the 95% CI against 0)."""
+        """ "beats", "trails" or "ties" the reference (the 95% CI against 0)."""
         if self.diff_mean + self.diff_ci95 < 0:
             return "beats"
         if self.diff_mean - self.diff_ci95 > 0:

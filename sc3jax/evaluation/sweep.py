@@ -30,7 +30,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from sc3jax import agents
 from sc3jax.evaluation.evaluate import episode_metrics, evaluate_stacked, summarize
 from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario, stack
-from sc3jax.schemes.registry import get_scheme
+from sc3jax.schemes.prescient import Prescient
+from sc3jax.schemes.registry import bind, get_scheme
 
 Array = jax.Array
 
@@ -159,14 +160,18 @@ def run_sweep(
     Chunks of `chunk_size` points are evaluated as one sharded program per
     scheme; each finished chunk goes to `out_dir/chunks/` at once, and a rerun
     with the same grid and settings skips finished chunks. `stop_after_chunks`
-    stops early (to test resuming). `drl(points, scenarios, key) -> rows`
-    trains and evaluates agents on a chunk when "drl" is among the schemes.
+    stops early (to test resuming). `drl(points, scenarios, key, bounds) -> rows`
+    trains and evaluates agents on a chunk when "drl" is among the schemes; it also
+    evaluates the `prescient` bounds among the schemes (`bounds`, names), with the trained
+    agents among their starts, so that no agent of the sweep beats the bound's optimiser
+    on its objective.
     """
     for name in schemes:
         if name != "drl":
             get_scheme(name)
     if "drl" in schemes and drl is None:
         raise ValueError("schemes: 'drl' needs a trainer (use sc3jax.evaluation.sweep.drl_runner)")
+    bounds = [n for n in schemes if "drl" in schemes and _is_prescient(n)]
     points = grid.points()
     scenarios = [grid.scenario(p) for p in points]  # validates every point before compiling
     out_dir = Path(out_dir)
@@ -202,8 +207,10 @@ def run_sweep(
         chunk_rows = []
         for name in schemes:
             if name == "drl":
-                chunk_rows += drl(chunk_points, stacked, key)
+                chunk_rows += drl(chunk_points, stacked, key, bounds)
                 continue
+            if name in bounds:
+                continue  # evaluated by drl, with the agents among its starts
             summary = jax.device_get(evaluate_stacked(stacked, name, key, episodes))
             chunk_rows += _rows(chunk_points, name, summary, seeds=1)
         tmp = path.with_suffix(".tmp")
@@ -212,6 +219,10 @@ def run_sweep(
         rows += chunk_rows
         done_now += 1
     return rows
+
+
+def _is_prescient(name: str) -> bool:
+    return name != "drl" and isinstance(bind(name).factory, Prescient)
 
 
 def write_csv(rows: list[dict], path: str | Path) -> None:
@@ -236,8 +247,8 @@ def _pool_seeds(metrics: dict[str, Array], points: int, seeds: int) -> dict[str,
     return pooled
 
 
-@functools.partial(jax.jit, static_argnames=("config", "episodes", "points", "seeds"))
-def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, seeds):
+@functools.partial(jax.jit, static_argnames=("config", "episodes", "points", "seeds", "bounds"))
+def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, seeds, bounds=()):
     states, curves = agents.train_many(keys, scenarios, config)
 
     def metrics_of(state, scn):
@@ -246,7 +257,20 @@ def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, see
     metrics = jax.vmap(metrics_of)(states, scenarios)
     per_seed = jax.vmap(summarize)(metrics)
     pooled = jax.vmap(summarize)(_pool_seeds(metrics, points, seeds))
-    return states, curves, per_seed, pooled
+    by_point = jax.tree.map(lambda a: a.reshape(points, seeds, *a.shape[1:]), states)
+    point_scenarios = jax.tree.map(lambda a: a[::seeds], scenarios)
+
+    def bound_summary(name, point_states, scn):
+        starts = tuple(agents.as_scheme(jax.tree.map(lambda a, i=i: a[i], point_states), config)
+                       for i in range(seeds))  # fmt: skip
+        bound = bind(name).replace(params=starts)
+        return summarize(episode_metrics(scn, bound, eval_key, episodes))
+
+    bound_summaries = {
+        name: jax.vmap(functools.partial(bound_summary, name))(by_point, point_scenarios)
+        for name in bounds
+    }
+    return states, curves, per_seed, pooled, bound_summaries
 
 
 def drl_runner(
@@ -263,19 +287,23 @@ def drl_runner(
     `<name>_seed<i>`. For PPO, `config.action` picks the action type (e.g.
     name="scheduling" with action="scheduling")."""
 
-    def run(points: list[dict], stacked: Scenario, key: Array) -> list[dict]:
+    def run(
+        points: list[dict], stacked: Scenario, key: Array, bounds: Sequence[str] = ()
+    ) -> list[dict]:
         P = stacked.Phi.shape[0]
         reps = jax.tree.map(lambda a: jnp.repeat(a, seeds, axis=0), stacked)
         seed_keys = jax.random.split(jax.random.key(train_seed), seeds)
         keys = seed_keys[jnp.tile(jnp.arange(seeds), P)]
-        _, curves, per_seed, pooled = _train_and_evaluate(
-            keys, reps, key, config, episodes, P, seeds
+        _, curves, per_seed, pooled, bound_summaries = _train_and_evaluate(
+            keys, reps, key, config, episodes, P, seeds, tuple(bounds)
         )
-        per_seed, pooled = jax.device_get((per_seed, pooled))
+        per_seed, pooled, bound_summaries = jax.device_get((per_seed, pooled, bound_summaries))
         rows = _rows(points, name, {k: v[: len(points)] for k, v in pooled.items()}, seeds)
         for i in range(seeds):
             sub = {k: v[i::seeds][: len(points)] for k, v in per_seed.items()}
             rows += _rows(points, f"{name}_seed{i}", sub, seeds=1)
+        for bound, summary in bound_summaries.items():
+            rows += _rows(points, bound, {k: v[: len(points)] for k, v in summary.items()}, 1)
         return rows
 
     # Part of run_sweep's chunk fingerprint: chunks of another agent config are not reused.

@@ -13,24 +13,19 @@ import numpy as np
 from sc3jax.loop import channel, env
 from sc3jax.loop.env import EnvState
 from sc3jax.loop.scenario import Scenario
+from sc3jax.schemes.planning import ZERO_SHARE, mirror_descent
 from sc3jax.schemes.rates import MAX_ENUMERATED_SENSORS, all_subsets, rate_fns, rising_branch
 from sc3jax.schemes.registry import register
 
 Array = jax.Array
 
-#: Backtracking exponentiated-gradient iterations per start, initial step, step factors.
+#: Exponentiated-gradient iterations per start (steps: `planning.mirror_descent`).
 GREEDY_ITERATIONS = 15
-GREEDY_STEP = 1.0
-GREEDY_STEP_UP, GREEDY_STEP_DOWN = 1.5, 0.5
 #: Fixed pseudo-random interior starts (Dirichlet(1), NumPy seed 0).
 GREEDY_RANDOM_STARTS = 4
 
-#: Bandwidths below this fraction of B_max count as zero: a float32 rate at a near-zero
-#: bandwidth overflows γ, and no rate exists there anyway (model §3.4).
-ZERO_SHARE = 1e-6
 
-
-def _greedy_starts(K: int) -> np.ndarray:
+def greedy_starts(K: int) -> np.ndarray:
     """Moving starts (n, K): shares on the simplex.
 
     The equal split over every set of ≥ 2 sensors (K ≤ MAX_ENUMERATED_SENSORS; for larger K
@@ -128,7 +123,7 @@ def greedy(key: Array, state: EnvState, scenario: Scenario) -> Array:
     pk) with shares w on the simplex Δ^{K-1} covers Σ B ≤ B_max without loss (budget is left
     unspent exactly when a sensor is capped at its peak).
     Non-convex (rates are 0 below an onset), so: multistart exponentiated-gradient (mirror)
-    descent on w, vectorised over the starts of `_greedy_starts`. Each step is
+    descent on w, vectorised over the starts of `greedy_starts`. Each step is
     w ← w ⊙ exp(−η ĝ), renormalised, with ĝ the share gradient scaled to max |ĝ| = 1; a step
     that does not lower the cost is rejected and η halved, an accepted one grows η by 1.5
     (per start). The best of all starts, the K single-sensor vertices and the equal split
@@ -139,6 +134,22 @@ def greedy(key: Array, state: EnvState, scenario: Scenario) -> Array:
     Fixed step schedules needed 20–30 steps to reach ~1e-3, and with only the vertices and
     the equal split as starts they were up to 19% off. Deterministic (ignores `key`).
     """
+    return greedy_search(state, scenario, GREEDY_ITERATIONS)
+
+
+def greedy_search(state: EnvState, scenario: Scenario, iterations: int) -> Array:
+    """greedy's search with `iterations` steps per start (the planners use fewer)."""
+    K, dt = scenario.num_sensors, state.h2.dtype
+    W0 = jnp.asarray(greedy_starts(K), dt)
+    fixed = jnp.concatenate([jnp.full((1, K), 1.0 / K, dt), jnp.eye(K, dtype=dt)])
+    return greedy_descent(state, scenario, W0, fixed, iterations)
+
+
+def greedy_descent(
+    state: EnvState, scenario: Scenario, W0: Array, fixed: Array, iterations: int
+) -> Array:
+    """greedy's search from the moving starts W0 (n, K) and the fixed shares `fixed` (m, K),
+    which are evaluated, not moved (the first wins ties)."""
     s = scenario
     K, dt = s.num_sensors, state.h2.dtype
     value, value_and_grad = expected_cost_fn(state, s)
@@ -151,26 +162,9 @@ def greedy(key: Array, state: EnvState, scenario: Scenario) -> Array:
         f, g = value_and_grad(bandwidth(W))
         return f, jnp.where(s.B_max * W < pk, g * s.B_max, 0.0)
 
-    def step(_: int, c: tuple[Array, ...]) -> tuple[Array, ...]:
-        W, f, g, eta = c
-        g_hat = g / (jnp.max(jnp.abs(g), axis=1, keepdims=True) + 1e-30)
-        W_new = W * jnp.exp(-eta[:, None] * g_hat)
-        W_new = W_new / jnp.sum(W_new, axis=1, keepdims=True)
-        f_new, g_new = share_grad(W_new)
-        ok = f_new < f
-        eta = jnp.where(ok, eta * GREEDY_STEP_UP, eta * GREEDY_STEP_DOWN)
-        return (
-            jnp.where(ok[:, None], W_new, W),
-            jnp.where(ok, f_new, f),
-            jnp.where(ok[:, None], g_new, g),
-            eta,
-        )
-
-    W0 = jnp.asarray(_greedy_starts(K), dt)
-    eta0 = jnp.full((W0.shape[0],), GREEDY_STEP, dt)
-    W, f, _, _ = jax.lax.fori_loop(0, GREEDY_ITERATIONS, step, (W0, *share_grad(W0), eta0))
-    fixed = bandwidth(jnp.concatenate([jnp.full((1, K), 1.0 / K, dt), jnp.eye(K, dtype=dt)]))
-    B = jnp.concatenate([fixed, bandwidth(W)])  # equal first: it wins ties (and all-NaN)
+    W, f = mirror_descent(share_grad, W0, iterations)
+    fixed = bandwidth(fixed)
+    B = jnp.concatenate([fixed, bandwidth(W)])  # the first fixed wins ties (and all-NaN)
     f = jnp.concatenate([value(fixed), f])
     best = jnp.argmin(jnp.where(jnp.isnan(f), jnp.inf, f))
     return jnp.where(B[best] > ZERO_SHARE * s.B_max, B[best], 0.0)

@@ -37,11 +37,19 @@ def all_subsets(K: int, min_size: int = 1) -> np.ndarray:
 def rate_fns(
     state: EnvState, scenario: Scenario
 ) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
-    """B (..., K) -> R_k(B_k) (model §1.3), and B -> (R, R') elementwise (forward mode)."""
+    """B (..., K) -> R_k(B_k) (model §1.3) on the channel of `state`, and B -> (R, R')
+    elementwise (forward mode)."""
+    return channel_rate_fns(state.h2, scenario)
+
+
+def channel_rate_fns(
+    h2: Array, scenario: Scenario
+) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
+    """`rate_fns` on the channel energies h2 (K,)."""
     s = scenario
 
     def rate(B: Array) -> Array:
-        return channel.fbl_rate(B, state.h2, s.p, s.N0, s.T, s.eps)
+        return channel.fbl_rate(B, h2, s.p, s.N0, s.T, s.eps)
 
     def slope(B: Array) -> tuple[Array, Array]:
         return jax.jvp(rate, (B,), (jnp.ones_like(B),))
@@ -92,3 +100,9 @@ def rising_branch(
     b0 = jnp.minimum(b0, pk)
     dead = DEAD_SENSOR_FACTOR * B_max
     return jnp.where(alive, b0, dead), jnp.where(alive, pk, dead)
+
+
+def peak_bandwidth(h2: Array, scenario: Scenario) -> Array:
+    """pk (K,): each sensor's rate peak on [0, B_max] on the channel h2 (`rising_branch`)."""
+    K = scenario.num_sensors
+    return rising_branch(*channel_rate_fns(h2, scenario), scenario.B_max, K, h2.dtype)[1]

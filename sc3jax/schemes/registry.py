@@ -9,10 +9,15 @@ the twin's prior (`state.xhat`, `state.P`). All but the `full` reference return
 B_k ≥ 0 with Σ_k B_k ≤ B_max. A new scheme is a new module that decorates its
 function with ``@register("name")`` and is imported by `sc3jax.schemes`.
 
+A scheme with settings (`mpc`, `prescient`) is a family: ``@register_family`` names
+its factory, and ``"mpc:H=3,S=8"`` is the member with those settings (ranges checked).
+
 A scheme with parameters (a trained actor) is a `BoundScheme`: a hashable
 ``factory(params) -> Scheme`` and the parameters, a pytree. The evaluator passes
 the parameters as traced arguments, so every agent of one configuration shares
-one compiled evaluation.
+one compiled evaluation. A non-causal `BoundScheme` (`prescient`) has a factory with
+``for_episode(params, episode_key, scenario) -> Scheme``: it plans per episode from
+what the episode's key determines (`episode_scheme`).
 """
 
 from __future__ import annotations
@@ -51,13 +56,68 @@ def scheme_names() -> tuple[str, ...]:
     return tuple(SCHEMES)
 
 
-def get_scheme(name: str) -> Scheme:
-    """The scheme registered under `name`; unknown names raise a `ValueError` listing them."""
+@dataclasses.dataclass(frozen=True)
+class SchemeFamily:
+    """Schemes with parameters, named ``"name:P1=v1,P2=v2"`` (e.g. ``"mpc:H=3,S=8"``).
+
+    `factory(**values)` makes the scheme (hashable, so that equal specs share one compiled
+    evaluation); `params` maps each parameter's short name to (keyword, type, low, high),
+    the allowed closed range; omitted parameters take the factory's defaults.
+    """
+
+    factory: Callable[..., Any]
+    params: dict[str, tuple[str, type, float, float]]
+
+    def make(self, name: str, spec: str) -> Any:
+        values: dict[str, Any] = {}
+        for item in filter(None, (part.strip() for part in spec.split(","))):
+            short, sep, text = item.partition("=")
+            if not sep or short.strip() not in self.params:
+                raise ValueError(f"scheme {name}: parameter {item!r} is not P=value with P one "
+                                 f"of {list(self.params)}")  # fmt: skip
+            keyword, kind, low, high = self.params[short.strip()]
+            try:
+                value = kind(text.strip())
+            except ValueError:
+                value = None
+            if value is None or not low <= value <= high:
+                kind_name = "an integer" if kind is int else "a number"
+                raise ValueError(f"scheme {name}: {short.strip()} must be {kind_name} in "
+                                 f"[{low:g}, {high:g}], got {text.strip()!r}")  # fmt: skip
+            values[keyword] = value
+        return self.factory(**values)
+
+
+#: Families of schemes with parameters; ``SCHEMES[name]`` is the family's default member.
+FAMILIES: dict[str, SchemeFamily] = {}
+
+
+def register_family(
+    name: str, params: dict[str, tuple[str, type, float, float]]
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Decorator of a factory ``(**params) -> scheme``: registers the family under `name` and
+    its default member (``factory()``) as the scheme `name`."""
+
+    def decorate(factory: Callable[..., Any]) -> Callable[..., Any]:
+        register(name)(factory())
+        FAMILIES[name] = SchemeFamily(factory, params)
+        return factory
+
+    return decorate
+
+
+def get_scheme(name: str) -> Any:
+    """The scheme registered under `name`, or a family member ``"family:P=v,..."``; unknown
+    names and parameters out of range raise a `ValueError` that lists what is allowed."""
+    family, sep, spec = name.partition(":")
+    if sep and family in FAMILIES:
+        return FAMILIES[family].make(family, spec)
     try:
         return SCHEMES[name]
     except KeyError:
         raise ValueError(
-            f"scheme: unknown scheme {name!r}; known schemes are {list(SCHEMES)}"
+            f"scheme: unknown scheme {name!r}; known schemes are {list(SCHEMES)} "
+            f"(with parameters: {', '.join(f + ':P=v,...' for f in FAMILIES)})"
         ) from None
 
 
@@ -88,12 +148,23 @@ class BoundScheme:
         return self.factory(self.params)
 
 
+def episode_scheme(bound: BoundScheme, key: Array, scenario: Scenario) -> Scheme:
+    """The scheme `bound` plays in the episode of `key`: its one scheme, or, for a non-causal
+    family (a factory with ``for_episode(params, key, scenario)``, e.g. `prescient`), the
+    sequence it planned for that episode."""
+    for_episode = getattr(bound.factory, "for_episode", None)
+    return bound.scheme if for_episode is None else for_episode(bound.params, key, scenario)
+
+
 def bind(scheme: str | Scheme | BoundScheme, name: str = "") -> BoundScheme:
     """Any scheme reference as a `BoundScheme`: a registered name, a `Scheme` function, or
     a `BoundScheme` (renamed if `name` is given)."""
     if isinstance(scheme, BoundScheme):
         return scheme.replace(name=name) if name else scheme
     if isinstance(scheme, str):
-        return BoundScheme(FixedScheme(get_scheme(scheme)), None, name or scheme)
+        found = get_scheme(scheme)
+        if isinstance(found, BoundScheme):  # a non-causal family member
+            return found.replace(name=name or scheme)
+        return BoundScheme(FixedScheme(found), None, name or scheme)
     label = name or getattr(scheme, "__name__", "scheme")
     return BoundScheme(FixedScheme(scheme), None, label)

@@ -332,4 +332,3 @@ def policy_action(
     if config.action == "scheduling":
         return (mean > 0).astype(mean.dtype)
     return jnp.clip(mean, -1.0, 1.0)
-

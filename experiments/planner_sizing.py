@@ -1,0 +1,85 @@
+"""Sizing of the planners: `mpc` cost vs horizon H and sampled paths S, its time per cycle,
+and the `prescient` bound's gap by restarts (model §3.8, §3.9).
+
+    python -m experiments.planner_sizing [--quick] [--out DIR] [--seed 0] [--episodes N]
+                                         [--b-max HZ]
+
+On the paper scenario at --b-max (50 kHz), every configuration is evaluated on the same
+draws as `greedy`; the table gives the cost, its paired difference to greedy (95% CI)
+and the run time per cycle (all episodes vmapped, compilation excluded). Writes
+planner_sizing.{csv,json} to DIR (runs/planner_sizing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from collections.abc import Sequence
+from typing import Any
+
+from experiments import setup
+
+NAME = "planner_sizing"
+HORIZONS = (1, 2, 3, 5)
+PATHS = (1, 4, 16)
+#: The bound's restarts: the default, then more descent and more corners.
+PRESCIENT_SPECS = ("prescient", "prescient:iters=400,corners=2", "prescient:iters=400,corners=8")
+
+
+def specs(quick: bool) -> list[str]:
+    """Scheme specs in table order: greedy, mpc over H × S (H = 1 once), prescient variants."""
+    if quick:
+        return ["greedy", "mpc:H=1", "mpc:H=2,S=2", "prescient:iters=20"]
+    mpc = ["mpc:H=1"] + [f"mpc:H={h},S={s}" for h in HORIZONS[1:] for s in PATHS]
+    return ["greedy", *mpc, *PRESCIENT_SPECS]
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    setup.configure_cpu(sharded=False)
+    import jax
+
+    from sc3jax.evaluation import evaluate_timed, paired_difference
+    from sc3jax.loop.scenario import paper_scenario
+
+    def add(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--episodes", type=int, default=None, help="default 500 (--quick 8)")
+        p.add_argument("--b-max", type=float, default=50e3, help="bandwidth budget in Hz")
+
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    episodes = args.episodes or (8 if args.quick else 500)
+    scenario = paper_scenario(B_max=args.b_max)
+    key = jax.random.PRNGKey(args.seed)
+    out = setup.out_dir(args, NAME)
+    clock = setup.RunClock()
+    rows, greedy = [], None
+    for spec in specs(args.quick):
+        result, compile_s, run_s = evaluate_timed(scenario, spec, key, episodes)
+        greedy = greedy or result
+        diff = paired_difference(result, greedy)
+        rows.append({
+            "scheme": spec, "cost": result.cost_mean, "cost_ci95": result.cost_ci95,
+            "expected_cost": result.expected_cost, "diverged": result.diverged,
+            "diff_vs_greedy": diff.diff_mean, "diff_ci95": diff.diff_ci95,
+            "verdict": diff.verdict, "compile_s": compile_s, "run_s": run_s,
+            "us_per_cycle": 1e6 * run_s / (episodes * scenario.horizon),
+        })  # fmt: skip
+        print(_line(rows[-1]), flush=True)
+    paths = setup.output_paths(out, NAME)
+    with open(paths["csv"], "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    budget = {"episodes": episodes, "B_max": args.b_max}
+    setup.write_json(paths["json"], {**clock.info(args.quick, budget), "rows": rows})
+    return {"rows": rows}
+
+
+def _line(r: dict) -> str:
+    return (f"{r['scheme']:<34}{r['cost']:>8.4f} ± {r['cost_ci95']:<7.3f}"
+            f"exp {r['expected_cost']:<8.4f}vs greedy {r['diff_vs_greedy']:+.4f} ± "
+            f"{r['diff_ci95']:.4f} {r['verdict']:<7}{r['us_per_cycle']:>9.1f} µs/cycle "
+            f"(compile {r['compile_s']:.0f} s)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""`prescient`: the non-causal bound, every channel of the episode known in advance
+(model §3.9).
+
+Per episode, it reads the whole channel sequence from the episode's key
+(`episode.channel_sequence`: the channels do not depend on the allocation) and minimises
+the episode's summed expected cost Σ_t tr(M P_t) over the whole allocation sequence
+(`planning.sequence_cost`). Starts: the sequences that the start schemes (greedy and mpc
+by default, plus any trained agents given) play in that very episode, recorded with
+`episode.run_episode`, and the best constant equal splits over a subset of sensors (the
+"corners": near instability the best sequences live there, where descent from greedy
+never arrives). Each descends by `planning.mirror_descent`; the best is replayed in the
+ordinary environment on the episode's own draws, so its sampled cost sits in the same
+table as every other scheme's. The chosen sequence is never worse than any start's on
+this objective, so no start scheme beats it there on any episode; where a scheme beats it
+on the sampled cost in expectation, the optimiser is too weak (`plan` reports the starts'
+costs to measure that).
+
+It needs ``signal_variance="innovation"`` (the default): then the covariance recursion
+does not depend on the noise, and the objective is the exact expected cost given the
+channels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from sc3jax.loop import env
+from sc3jax.loop.env import EnvState
+from sc3jax.loop.scenario import Scenario
+from sc3jax.schemes import planning
+from sc3jax.schemes.episode import channel_sequence, cycle_keys, run_episode
+from sc3jax.schemes.rates import peak_bandwidth
+from sc3jax.schemes.registry import BoundScheme, Scheme, bind, register_family
+
+Array = jax.Array
+
+#: Defaults, sized on the paper scenario (model §3.9: the gap by restarts).
+PRESCIENT_ITERATIONS = 100
+PRESCIENT_CORNERS = 2
+PRESCIENT_STARTS = ("greedy", "mpc")
+
+
+@dataclasses.dataclass(frozen=True)
+class Prescient:
+    """The `prescient` family: start schemes (registered names), descent iterations and
+    the number of corners descended. A `BoundScheme` factory whose params are extra start
+    schemes (e.g. trained agents, `BoundScheme`s)."""
+
+    starts: tuple[str, ...] = PRESCIENT_STARTS
+    iterations: int = PRESCIENT_ITERATIONS
+    corners: int = PRESCIENT_CORNERS
+
+    def __call__(self, params: Any) -> Scheme:
+        raise TypeError("prescient: non-causal; it plans per episode (use for_episode)")
+
+    def for_episode(self, params: Any, key: Array, scenario: Scenario) -> Scheme:
+        """The scheme that replays the sequence planned for the episode of `key`."""
+        B_seq = self.plan(params, key, scenario)[0]
+
+        def replay(cycle_key: Array, state: EnvState, scenario: Scenario) -> Array:
+            return B_seq[jnp.minimum(state.t, B_seq.shape[0] - 1)]
+
+        return replay
+
+    def plan(self, params: Any, key: Array, scenario: Scenario) -> tuple[Array, Array, Array]:
+        """(B (horizon, K), its summed expected cost, the costs of the start sequences).
+
+        Args:
+          params: a tuple of extra start `BoundScheme`s (causal), or None.
+          key: the episode key (as the evaluator derives it).
+          scenario: an unbatched scenario with ``signal_variance="innovation"``.
+        """
+        s = scenario
+        if s.signal_variance != "innovation":
+            raise ValueError("prescient: needs signal_variance='innovation' (the expected "
+                             "cost must not depend on the noise), got "
+                             f"{s.signal_variance!r}")  # fmt: skip
+        h2 = channel_sequence(key, s)
+        start, _ = env.reset(cycle_keys(key, s)[0], s)
+        peaks = jax.vmap(lambda h: peak_bandwidth(h, s))(h2)
+
+        def objective(W: Array) -> Array:
+            B = planning.share_bandwidth(W, peaks, s.B_max)
+            return planning.sequence_cost(B, h2, start.P, start.xhat, s)[0]
+
+        schemes = [bind(name).scheme for name in self.starts] + [b.scheme for b in params or ()]
+        played = [run_episode(key, s, scheme)[1]["bandwidth"] for scheme in schemes]
+        W_played = planning.bandwidth_shares(jnp.stack(played))
+        corners = jnp.asarray(planning.subset_corners(s.num_sensors), h2.dtype)
+        W_corners = jnp.repeat(corners[:, None, :], s.horizon, axis=1)
+        f_corners = jax.vmap(objective)(W_corners)
+        top = jnp.argsort(jnp.nan_to_num(f_corners, nan=jnp.inf))[: self.corners]
+        W0 = jnp.concatenate([W_played, W_corners[top]])
+        W, f = planning.mirror_descent(planning.batched_value_and_grad(objective), W0,
+                                       self.iterations)  # fmt: skip
+        best = jnp.argmin(jnp.where(jnp.isnan(f), jnp.inf, f))
+        f_played = jax.vmap(objective)(W_played)
+        return planning.share_bandwidth(W[best], peaks, s.B_max), f[best], f_played
+
+
+def prescient_scheme(
+    *agents: BoundScheme, starts: tuple[str, ...] = PRESCIENT_STARTS,
+    iterations: int = PRESCIENT_ITERATIONS, corners: int = PRESCIENT_CORNERS,
+    name: str = "prescient",
+) -> BoundScheme:  # fmt: skip
+    """The `prescient` bound with extra start schemes, e.g. trained agents
+    (`sc3jax.agents.as_scheme`), whose sequences also start the descent.
+
+    Returns:
+      A non-causal `BoundScheme` for `evaluation.evaluate` (planned per episode).
+    """
+    return BoundScheme(Prescient(tuple(starts), iterations, corners), tuple(agents), name)
+
+
+@register_family("prescient", {"iters": ("iterations", int, 0, 10000),
+                               "corners": ("corners", int, 0, 1024),
+                               "mpc": ("with_mpc", int, 0, 1)})  # fmt: skip
+def prescient(
+    iterations: int = PRESCIENT_ITERATIONS, corners: int = PRESCIENT_CORNERS, with_mpc: int = 1
+) -> BoundScheme:
+    """The registered `prescient` (``"prescient:iters=100,corners=2,mpc=1"`` by name;
+    mpc=0 drops mpc from the starts)."""
+    starts = PRESCIENT_STARTS if with_mpc else ("greedy",)
+    return prescient_scheme(starts=starts, iterations=iterations, corners=corners)

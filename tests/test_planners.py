@@ -1,0 +1,239 @@
+"""The planners (model §3.8 `mpc`, §3.9 `prescient`) and their shared pieces
+(`schemes.planning`, `schemes.episode`): the covariance recursion against the filter,
+gradients against finite differences, mpc against greedy, the bound against every start,
+the replay through the environment, the channels read from the keys, the family names."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sc3jax import agents, schemes
+from sc3jax.evaluation import evaluate, paired_difference
+from sc3jax.evaluation.evaluate import rollout
+from sc3jax.loop import env
+from sc3jax.loop.scenario import paper_scenario
+from sc3jax.schemes import planning
+from sc3jax.schemes.episode import channel_sequence, run_episode
+from sc3jax.schemes.greedy import expected_cost_fn, greedy
+from sc3jax.schemes.mpc import MPC
+from sc3jax.schemes.prescient import Prescient, prescient_scheme
+
+
+def _states(key, s, n, steps=3):
+    """States after a reset and a few equal-allocation cycles, one per key."""
+
+    def one(k):
+        k_reset, *ks = jax.random.split(k, steps + 1)
+        state, _ = env.reset(k_reset, s)
+        for kk in ks:
+            B = jnp.full((s.num_sensors,), s.B_max / s.num_sensors)
+            state, *_ = env.step_bandwidth(kk, state, B, s)
+        return state
+
+    return jax.vmap(one)(jax.random.split(key, n))
+
+
+# --------------------------------------------------------------------------- planning
+
+
+def test_posterior_matches_the_filter_and_is_finite_for_silent_sensors(x64):
+    s = paper_scenario(B_max=50e3)
+    states = _states(jax.random.PRNGKey(0), s, 16)
+    B = jax.random.dirichlet(jax.random.PRNGKey(1), jnp.ones(4), (16,)) * s.B_max
+    B = B.at[:4, 0].set(0.0).at[4:8, :2].set(0.0)  # silent sensors
+    got = jax.vmap(lambda st, b: planning.posterior(st.P, st.xhat, st.h2, b, s))(states, B)
+    want = jax.vmap(lambda st, b: env.posterior_cov(b, st, s))(states, B)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+    # with no bandwidth at all the posterior is the prior
+    none = jax.vmap(lambda st: planning.posterior(st.P, st.xhat, st.h2, jnp.zeros(4), s))(states)
+    np.testing.assert_allclose(none, states.P, rtol=1e-12)
+
+
+def test_sequence_cost_gradient_matches_finite_differences(x64):
+    s = paper_scenario(B_max=40e3, horizon=6)
+    key = jax.random.PRNGKey(2)
+    h2 = s.g * jax.random.exponential(key, (6, 4), jnp.float64)
+    W = jax.random.dirichlet(jax.random.PRNGKey(3), jnp.ones(4), (6,))
+    peaks = jax.vmap(lambda h: schemes.rates.peak_bandwidth(h, s))(h2)
+
+    def f(W):
+        B = planning.share_bandwidth(W, peaks, s.B_max)
+        return planning.sequence_cost(B, h2, s.P1, jnp.zeros(4), s)[0]
+
+    g = jax.grad(f)(W)
+    direction = jax.random.normal(jax.random.PRNGKey(4), W.shape, jnp.float64)
+    h = 1e-6
+    fd = (f(W + h * direction) - f(W - h * direction)) / (2 * h)
+    np.testing.assert_allclose(jnp.sum(g * direction), fd, rtol=1e-5)
+    # a silent sensor (share 0) gives a finite gradient, zero for that sensor
+    g0 = jax.grad(f)(W.at[:, 1].set(0.0))
+    assert np.all(np.isfinite(g0)) and np.all(g0[:, 1] == 0)
+
+
+def test_sequence_cost_of_one_cycle_is_greedys_objective(x64):
+    s = paper_scenario(B_max=50e3)
+    states = _states(jax.random.PRNGKey(5), s, 8)
+    B = jax.random.dirichlet(jax.random.PRNGKey(6), jnp.ones(4), (8,)) * s.B_max
+
+    def both(state, b):
+        one = planning.sequence_cost(b[None], state.h2[None], state.P, state.xhat, s)[0]
+        return one, expected_cost_fn(state, s)[0](b[None])[0]
+
+    one, ref = jax.vmap(both)(states, B)
+    np.testing.assert_allclose(one, ref, rtol=1e-9)
+
+
+def test_mirror_descent_never_increases_a_start():
+    def value_and_grad(W):  # a convex quadratic on each row
+        target = jnp.asarray([0.7, 0.2, 0.1])
+        return jnp.sum((W - target) ** 2, axis=(1, 2)), 2 * (W - target)
+
+    W0 = jax.random.dirichlet(jax.random.PRNGKey(7), jnp.ones(3), (5, 2))
+    W, f = planning.mirror_descent(value_and_grad, W0, 30)
+    f0 = value_and_grad(W0)[0]
+    assert np.all(f <= f0) and np.all(f < 1e-3)
+    np.testing.assert_allclose(W.sum(-1), 1.0, rtol=1e-6)
+
+
+# --------------------------------------------------------------------------- mpc
+
+#: One compiled batched plan per mpc setting (paper scenario traced).
+_PLAN = jax.jit(
+    lambda mpc, keys, states, s: jax.vmap(mpc.plan, in_axes=(0, 0, None))(keys, states, s),
+    static_argnums=0,
+)
+
+
+@pytest.fixture(scope="module")
+def mpc_states():
+    s = paper_scenario(B_max=50e3)
+    return (
+        s,
+        _states(jax.random.PRNGKey(8), s, 24, steps=4),
+        jax.random.split(jax.random.PRNGKey(9), 24),
+    )
+
+
+def test_mpc_with_horizon_one_is_greedy(mpc_states):
+    s, states, keys = mpc_states
+    B, f, f_greedy = _PLAN(MPC(horizon=1), keys, states, s)
+    B_greedy = jax.vmap(greedy, in_axes=(0, 0, None))(keys, states, s)
+    f_ref = jax.vmap(lambda st, b: expected_cost_fn(st, s)[0](b[None])[0])(states, B_greedy)
+    # its objective is greedy's, and it starts from greedy's answer: never worse, and no
+    # better than greedy's own search tolerance
+    np.testing.assert_allclose(f, f_ref, rtol=2e-3)
+    assert np.all(f <= f_ref * (1 + 1e-5))
+    assert np.all(np.asarray(B).sum(-1) <= s.B_max * (1 + 1e-5)) and np.all(np.asarray(B) >= 0)
+
+
+@pytest.mark.slow  # its own compilation of a 3-cycle, 2-path plan (~1 min)
+def test_mpc_never_worse_than_its_greedy_start_and_meets_the_budget(mpc_states):
+    s, states, keys = mpc_states
+    B, f, f_greedy = _PLAN(MPC(horizon=3, paths=2), keys, states, s)
+    assert np.all(np.isfinite(f)) and np.all(f <= f_greedy * (1 + 1e-6))
+    assert np.mean(f < f_greedy * (1 - 1e-4)) > 0.25  # the lookahead changes decisions
+    B = np.asarray(B, np.float64)
+    assert np.all(B >= 0) and np.all(B.sum(-1) <= float(s.B_max) * (1 + 1e-5))
+
+
+# --------------------------------------------------------------------------- episodes
+
+
+def test_channel_sequence_is_the_one_the_environment_draws():
+    s = paper_scenario(B_max=50e3, horizon=12)
+    for seed in range(3):
+        key = jax.random.PRNGKey(seed)
+        _, info = run_episode(key, s, schemes.get_scheme("sensing"))
+        np.testing.assert_array_equal(channel_sequence(key, s), info["h2"])
+
+
+# --------------------------------------------------------------------------- prescient
+
+SHORT = 10  # cycles: the bound's tests plan short episodes
+
+
+@pytest.fixture(scope="module")
+def agent():
+    """A briefly trained PPO agent on the 30 kHz short-episode scenario (a start scheme)."""
+    s = paper_scenario(B_max=30e3, horizon=SHORT)
+    config = agents.make_config("ppo", "tuned", total_steps=2048, num_envs=8, num_steps=32,
+                                minibatch_size=128, epochs=2)  # fmt: skip
+    state, _ = agents.train(jax.random.key(0), s, config, agents.FAST_COMPILE)
+    return agents.as_scheme(state, config, name="drl")
+
+
+@pytest.mark.slow  # trains an agent and compiles a plan with greedy, mpc and agent starts
+@pytest.mark.parametrize("B_max", [30e3, 50e3])
+def test_prescient_is_below_every_start_on_every_episode(B_max, agent):
+    s = paper_scenario(B_max=B_max, horizon=SHORT)
+    bound = Prescient(starts=("greedy", "mpc"), iterations=30, corners=2)
+    keys = jax.random.split(jax.random.PRNGKey(10), 12)
+    B, f, f_starts = jax.jit(jax.vmap(bound.plan, in_axes=(None, 0, None)))((agent,), keys, s)
+    assert f_starts.shape == (12, 3)  # greedy, mpc, the agent
+    assert np.all(np.isfinite(f)) and np.all(f <= f_starts.min(axis=1) * (1 + 1e-6))
+    B = np.asarray(B, np.float64)
+    assert B.shape == (12, SHORT, 4)
+    assert np.all(B >= 0) and np.all(B.sum(-1) <= float(s.B_max) * (1 + 1e-5))
+    # and each start's objective is the mean expected cost that scheme gets in evaluation
+    scheme = schemes.get_scheme("greedy")
+    exp = jax.vmap(lambda k: rollout(k, s, scheme)["expected_cost"])(keys)
+    np.testing.assert_allclose(f_starts[:, 0] / SHORT, exp, rtol=2e-4)
+
+
+def test_prescient_replay_reproduces_its_objective():
+    s = paper_scenario(B_max=40e3, horizon=SHORT)
+    bound = prescient_scheme(starts=("greedy",), iterations=20, corners=1)
+    key = jax.random.PRNGKey(11)
+    keys = jax.random.split(key, 8)
+    _, f, _ = jax.vmap(bound.factory.plan, in_axes=(None, 0, None))((), keys, s)
+    result = evaluate(s, bound, key, episodes=8)
+    # the evaluator's episode keys are split(key, episodes): the replay's expected cost is
+    # the planned one (Joseph-form filter vs the planner's recursion: float32 rounding)
+    exp = jax.vmap(lambda k: rollout(k, s, schemes.episode_scheme(bound, k, s))["expected_cost"])(
+        keys
+    )
+    np.testing.assert_allclose(exp * SHORT, f, rtol=1e-4)
+    np.testing.assert_allclose(result.expected_cost, np.mean(f) / SHORT, rtol=1e-4)
+    greedy_result = evaluate(s, "greedy", key, episodes=8)
+    assert result.expected_cost <= greedy_result.expected_cost
+    d = paired_difference(result, greedy_result)
+    assert d.episodes == 8 and np.isfinite(d.diff_mean)
+
+
+def test_prescient_needs_the_innovation_signal_variance():
+    s = paper_scenario(B_max=40e3, horizon=SHORT, signal_variance="second_moment")
+    with pytest.raises(ValueError, match="prescient: needs signal_variance='innovation'"):
+        Prescient(starts=("greedy",)).plan((), jax.random.PRNGKey(0), s)
+
+
+# --------------------------------------------------------------------------- family names
+
+
+def test_family_members_by_name():
+    m = schemes.get_scheme("mpc:H=5,S=8")
+    assert isinstance(m, MPC) and (m.horizon, m.paths) == (5, 8)
+    assert schemes.get_scheme("mpc:H=5,S=8") == m and hash(
+        schemes.get_scheme("mpc:S=8,H=5")
+    ) == hash(m)
+    assert schemes.get_scheme("mpc") == MPC()
+    b = schemes.bind("prescient:iters=7,mpc=0")
+    assert isinstance(b.factory, Prescient) and b.name == "prescient:iters=7,mpc=0"
+    assert b.factory.iterations == 7 and b.factory.starts == ("greedy",)
+    assert schemes.bind("mpc:H=2").name == "mpc:H=2"
+
+
+@pytest.mark.parametrize(
+    ("name", "message"),
+    [
+        ("mpc:H=0", r"scheme mpc: H must be an integer in \[1, 40\], got '0'"),
+        ("mpc:H=x", r"H must be an integer"),
+        ("mpc:Q=1", r"parameter 'Q=1' is not P=value with P one of \['H', 'S', 'iters'\]"),
+        ("mpc:H", r"parameter 'H' is not P=value"),
+        ("prescient:mpc=2", r"scheme prescient: mpc must be an integer in \[0, 1\]"),
+        ("nope:H=1", r"unknown scheme 'nope:H=1'"),
+    ],
+)
+def test_family_errors_name_the_parameter_and_range(name, message):
+    with pytest.raises(ValueError, match=message):
+        schemes.get_scheme(name)
