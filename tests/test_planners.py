@@ -167,7 +167,7 @@ def agent():
 @pytest.mark.parametrize("B_max", [30e3, 50e3])
 def test_prescient_is_below_every_start_on_every_episode(B_max, agent):
     s = paper_scenario(B_max=B_max, horizon=SHORT)
-    bound = Prescient(starts=("greedy", "mpc"), iterations=30, corners=2)
+    bound = Prescient(starts=("greedy", "mpc"), iterations=30, descents=3)
     keys = jax.random.split(jax.random.PRNGKey(10), 12)
     B, f, f_starts = jax.jit(jax.vmap(bound.plan, in_axes=(None, 0, None)))((agent,), keys, s)
     assert f_starts.shape == (12, 3)  # greedy, mpc, the agent
@@ -183,7 +183,7 @@ def test_prescient_is_below_every_start_on_every_episode(B_max, agent):
 
 def test_prescient_replay_reproduces_its_objective():
     s = paper_scenario(B_max=40e3, horizon=SHORT)
-    bound = prescient_scheme(starts=("greedy",), iterations=20, corners=1)
+    bound = prescient_scheme(starts=("greedy",), iterations=20, descents=2)
     key = jax.random.PRNGKey(11)
     keys = jax.random.split(key, 8)
     _, f, _ = jax.vmap(bound.factory.plan, in_axes=(None, 0, None))((), keys, s)

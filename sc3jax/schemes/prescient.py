@@ -6,9 +6,10 @@ Per episode, it reads the whole channel sequence from the episode's key
 the episode's summed expected cost Σ_t tr(M P_t) over the whole allocation sequence
 (`planning.sequence_cost`). Starts: the sequences that the start schemes (greedy and mpc
 by default, plus any trained agents given) play in that very episode, recorded with
-`episode.run_episode`, and the best constant equal splits over a subset of sensors (the
+`episode.run_episode`, and the constant equal splits over each subset of sensors (the
 "corners": near instability the best sequences live there, where descent from greedy
-never arrives). Each descends by `planning.mirror_descent`; the best is replayed in the
+never arrives). The best few candidates by cost descend by `planning.mirror_descent`
+(`descents`); the best of all is replayed in the
 ordinary environment on the episode's own draws, so its sampled cost sits in the same
 table as every other scheme's. The chosen sequence is never worse than any start's on
 this objective, so no start scheme beats it there on any episode; where a scheme beats it
@@ -40,19 +41,20 @@ Array = jax.Array
 
 #: Defaults, sized on the paper scenario (model §3.9: the gap by restarts).
 PRESCIENT_ITERATIONS = 100
-PRESCIENT_CORNERS = 2
+PRESCIENT_DESCENTS = 4
 PRESCIENT_STARTS = ("greedy", "mpc")
 
 
 @dataclasses.dataclass(frozen=True)
 class Prescient:
     """The `prescient` family: start schemes (registered names), descent iterations and
-    the number of corners descended. A `BoundScheme` factory whose params are extra start
-    schemes (e.g. trained agents, `BoundScheme`s)."""
+    how many of the best candidates (the starts' sequences and the corners, ranked by
+    their cost) descend. A `BoundScheme` factory whose params are extra start schemes
+    (e.g. trained agents, `BoundScheme`s)."""
 
     starts: tuple[str, ...] = PRESCIENT_STARTS
     iterations: int = PRESCIENT_ITERATIONS
-    corners: int = PRESCIENT_CORNERS
+    descents: int = PRESCIENT_DESCENTS
 
     def __call__(self, params: Any) -> Scheme:
         raise TypeError("prescient: non-causal; it plans per episode (use for_episode)")
@@ -89,22 +91,27 @@ class Prescient:
 
         schemes = [bind(name).scheme for name in self.starts] + [b.scheme for b in params or ()]
         played = [run_episode(key, s, scheme)[1]["bandwidth"] for scheme in schemes]
-        W_played = planning.bandwidth_shares(jnp.stack(played))
         corners = jnp.asarray(planning.subset_corners(s.num_sensors), h2.dtype)
-        W_corners = jnp.repeat(corners[:, None, :], s.horizon, axis=1)
-        f_corners = jax.vmap(objective)(W_corners)
-        top = jnp.argsort(jnp.nan_to_num(f_corners, nan=jnp.inf))[: self.corners]
-        W0 = jnp.concatenate([W_played, W_corners[top]])
-        W, f = planning.mirror_descent(planning.batched_value_and_grad(objective), W0,
-                                       self.iterations)  # fmt: skip
+        candidates = jnp.concatenate([
+            planning.bandwidth_shares(jnp.stack(played)),
+            jnp.repeat(corners[:, None, :], s.horizon, axis=1),
+        ])  # fmt: skip
+        f_candidates = jax.vmap(objective)(candidates)
+        order = jnp.argsort(jnp.where(jnp.isnan(f_candidates), jnp.inf, f_candidates))
+        top = order[: min(self.descents, candidates.shape[0])]
+        W, f = planning.mirror_descent(planning.batched_value_and_grad(objective),
+                                       candidates[top], self.iterations)  # fmt: skip
         best = jnp.argmin(jnp.where(jnp.isnan(f), jnp.inf, f))
-        f_played = jax.vmap(objective)(W_played)
-        return planning.share_bandwidth(W[best], peaks, s.B_max), f[best], f_played
+        return (
+            planning.share_bandwidth(W[best], peaks, s.B_max),
+            f[best],
+            f_candidates[: len(played)],
+        )
 
 
 def prescient_scheme(
     *agents: BoundScheme, starts: tuple[str, ...] = PRESCIENT_STARTS,
-    iterations: int = PRESCIENT_ITERATIONS, corners: int = PRESCIENT_CORNERS,
+    iterations: int = PRESCIENT_ITERATIONS, descents: int = PRESCIENT_DESCENTS,
     name: str = "prescient",
 ) -> BoundScheme:  # fmt: skip
     """The `prescient` bound with extra start schemes, e.g. trained agents
@@ -113,16 +120,16 @@ def prescient_scheme(
     Returns:
       A non-causal `BoundScheme` for `evaluation.evaluate` (planned per episode).
     """
-    return BoundScheme(Prescient(tuple(starts), iterations, corners), tuple(agents), name)
+    return BoundScheme(Prescient(tuple(starts), iterations, descents), tuple(agents), name)
 
 
 @register_family("prescient", {"iters": ("iterations", int, 0, 10000),
-                               "corners": ("corners", int, 0, 1024),
+                               "descents": ("descents", int, 1, 1024),
                                "mpc": ("with_mpc", int, 0, 1)})  # fmt: skip
 def prescient(
-    iterations: int = PRESCIENT_ITERATIONS, corners: int = PRESCIENT_CORNERS, with_mpc: int = 1
+    iterations: int = PRESCIENT_ITERATIONS, descents: int = PRESCIENT_DESCENTS, with_mpc: int = 1
 ) -> BoundScheme:
-    """The registered `prescient` (``"prescient:iters=100,corners=2,mpc=1"`` by name;
+    """The registered `prescient` (``"prescient:iters=100,descents=3,mpc=1"`` by name;
     mpc=0 drops mpc from the starts)."""
     starts = PRESCIENT_STARTS if with_mpc else ("greedy",)
-    return prescient_scheme(starts=starts, iterations=iterations, corners=corners)
+    return prescient_scheme(starts=starts, iterations=iterations, descents=descents)
