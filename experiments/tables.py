@@ -73,6 +73,10 @@ def metric_table(
     return "\n".join(lines)
 
 
+#: Marks of the paired verdicts (evaluation.evaluate.paired_verdict) in the tables.
+VERDICT_MARKS = {"beats": "<", "trails": ">", "ties": "="}
+
+
 def cost_table(
     rows: Sequence[dict],
     x: str,
@@ -84,12 +88,14 @@ def cost_table(
 ) -> str:
     """Per x value: each scheme's mean cost ± 95% CI (and diverged share); with `verdict`,
     whether drl beats sensing and communication (lower mean; '*' where the CIs do not
-    overlap) and drl's relative gap to greedy and to the prescient bound."""
+    overlap) and drl's relative gap to greedy and to the prescient bound; the greedy gap
+    carries the paired verdict (`VERDICT_MARKS`: < beats, > trails, = ties; 95% CI of the
+    per-episode difference on the same draws)."""
     by, xs = _by_point(rows, x)
     width = 32
     header = f"{x_label:>12}" + "".join(f"{s:>{width}}" for s in schemes)
     if verdict:
-        header += f"{'drl<sens':>10}{'drl<comm':>10}{'vs greedy':>11}{'vs bound':>10}"
+        header += f"{'drl<sens':>10}{'drl<comm':>10}{'vs greedy':>15}{'vs bound':>10}"
     lines = [header, "-" * len(header)]
     for xv in xs:
         line = f"{x_transform(xv):>12.4g}"
@@ -106,10 +112,13 @@ def cost_table(
                 beats = drl["cost_mean"] < o["cost_mean"]
                 sure = drl["cost_mean"] + drl["cost_ci95"] < o["cost_mean"] - o["cost_ci95"]
                 line += f"{('yes' + ('*' if sure else '')) if beats else 'no':>10}"
-            for other, w in (("greedy", 11), ("prescient", 10)):
+            for other, w in (("greedy", 15), ("prescient", 10)):
                 o = by.get((xv, other))
                 gap = (drl["cost_mean"] / o["cost_mean"] - 1) if o and o["cost_mean"] else None
-                line += f"{f'{gap:+.1%}' if gap is not None else '-':>{w}}"
+                text = f"{gap:+.1%}" if gap is not None else "-"
+                if other == drl.get("paired_vs"):  # the paired verdict on the same draws
+                    text += " " + VERDICT_MARKS[drl["verdict"]]
+                line += f"{text:>{w}}"
         lines.append(line)
     return "\n".join(lines)
 

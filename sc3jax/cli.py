@@ -70,13 +70,25 @@ def _list(values: list[str] | None) -> list[str]:
     return [v.strip() for token in values or [] for v in token.split(",") if v.strip()]
 
 
+def _scheme_list(values: list[str] | None) -> list[str]:
+    """`_list` for scheme names, keeping a family's settings together: "equal,mpc:H=3,S=8"
+    -> ["equal", "mpc:H=3,S=8"] (a P=v item without ':' continues the name before it)."""
+    names: list[str] = []
+    for item in _list(values):
+        if "=" in item and ":" not in item and names and ":" in names[-1]:
+            names[-1] += "," + item
+        else:
+            names.append(item)
+    return names
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import jax
 
     from sc3jax.evaluation import evaluate, format_table
     from sc3jax.schemes import get_scheme
 
-    args.schemes = _list(args.schemes)
+    args.schemes = _scheme_list(args.schemes)
     for name in args.schemes:  # fail on unknown names before anything compiles
         get_scheme(name)
     scenario = _scenario(args)
@@ -174,7 +186,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from sc3jax.evaluation import evaluate, format_table, pooled
     from sc3jax.schemes import get_scheme
 
-    args.baselines = _list(args.baselines)
+    args.baselines = _scheme_list(args.baselines)
     for name in args.baselines:
         get_scheme(name)
     if args.seeds < 1:
@@ -291,7 +303,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                       scenario_seed=int(spec.get("scenario_seed", args.scenario_seed)),
                       overrides={**spec.get("overrides", {}), **overrides},
                       base_file=args.scenario)  # fmt: skip
-    schemes = list(spec.get("schemes", _list(args.schemes)))
+    schemes = list(spec.get("schemes", _scheme_list(args.schemes)))
     config = _agent_config(args) if "drl" in schemes else None
     drl = sweep.drl_runner(config, seeds=args.seeds, episodes=args.episodes,
                            train_seed=args.seed) if config else None  # fmt: skip

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from sc3jax import schemes
-from sc3jax.cli import _list, _parse_grid, build_parser, main
+from sc3jax.cli import _list, _parse_grid, _scheme_list, build_parser, main
 from sc3jax.evaluation import RESULT_KEYS
 
 
@@ -38,6 +38,9 @@ def test_cli_writes_results_with_config_and_scenario(tmp_path, capsys):
     [
         (["--b-max", "-5"], "B_max"),
         (["--schemes", "equal", "bogus"], "bogus"),
+        (["--schemes", "equal,mpc:H=0,S=4"], "scheme mpc: H must be an integer in [1, 40]"),
+        (["--schemes", "mpc:depth=3"], "parameter 'depth=3'"),
+        (["--schemes", "prescient:iters=-1"], "scheme prescient: iters"),
     ],
 )
 def test_cli_errors_name_the_field(argv, field, capsys):
@@ -64,6 +67,15 @@ def test_list_options_take_commas_and_spaces(tokens):
     assert _list(tokens) == ["equal", "greedy", "full"]
     args = build_parser().parse_args(["evaluate", "--schemes", *tokens])
     assert _list(args.schemes) == ["equal", "greedy", "full"]
+
+
+@pytest.mark.parametrize(
+    "tokens",
+    [["equal,mpc:H=3,S=8,greedy"], ["equal", "mpc:H=3,S=8", "greedy"],
+     ["equal,mpc:H=3", "S=8", "greedy"]],
+)  # fmt: skip
+def test_scheme_lists_keep_family_settings_together(tokens):
+    assert _scheme_list(tokens) == ["equal", "mpc:H=3,S=8", "greedy"]
 
 
 def test_default_scheme_lists_are_the_registry():

@@ -121,7 +121,13 @@ def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episo
 
 
 def _summary(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
-    return summarize(episode_metrics(scenario, bound, key, episodes))
+    metrics = episode_metrics(scenario, bound, key, episodes)
+    return {**summarize(metrics), "episode_cost": masked_episode_cost(metrics)}
+
+
+def masked_episode_cost(metrics: dict[str, Array]) -> Array:
+    """Per-episode mean cost, NaN for an episode with a non-finite cost (for pairing)."""
+    return jnp.where(metrics["finite"], metrics["cost"], jnp.nan)
 
 
 @functools.partial(jax.jit, static_argnames=("episodes", "stacked"))
@@ -266,11 +272,7 @@ class PairedDifference:
     @property
     def verdict(self) -> str:
         """ "beats", "trails" or "ties" the reference (the 95% CI against 0)."""
-        if self.diff_mean + self.diff_ci95 < 0:
-            return "beats"
-        if self.diff_mean - self.diff_ci95 > 0:
-            return "trails"
-        return "ties"
+        return paired_verdict(self.diff_mean, self.diff_ci95)
 
     def to_dict(self) -> dict[str, Any]:
         return {"paired_vs": self.paired_vs, "diff_mean": self.diff_mean,
@@ -302,12 +304,28 @@ def paired_difference(result: EvalResult, reference: EvalResult) -> PairedDiffer
       over the episodes that are finite for both; NaN if fewer than two are.
     """
     ref = np.asarray(reference.episode_cost, np.float64)
-    diff = _per_episode(result, ref.size) - ref
+    mean, ci, n = paired_stats(_per_episode(result, ref.size), ref)
+    return PairedDifference(result.scheme, reference.scheme, mean, ci, n)
+
+
+def paired_verdict(diff_mean: float, diff_ci95: float) -> str:
+    """ "beats" when the whole CI of the difference lies below 0, "trails" above, else "ties"."""
+    if diff_mean + diff_ci95 < 0:
+        return "beats"
+    if diff_mean - diff_ci95 > 0:
+        return "trails"
+    return "ties"
+
+
+def paired_stats(costs: Any, reference_costs: Any) -> tuple[float, float, int]:
+    """(mean, 95% CI half-width, n) of the per-episode differences costs − reference_costs
+    over the n episodes where both are finite (NaN, NaN, n when n < 2)."""
+    diff = np.asarray(costs, np.float64) - np.asarray(reference_costs, np.float64)
     diff = diff[np.isfinite(diff)]
     n = diff.size
-    mean = float(diff.mean()) if n else float("nan")
-    ci = float(Z95 * diff.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
-    return PairedDifference(result.scheme, reference.scheme, mean, ci, n)
+    if n < 2:
+        return float("nan"), float("nan"), n
+    return float(diff.mean()), float(Z95 * diff.std(ddof=1) / np.sqrt(n)), n
 
 
 def format_table(

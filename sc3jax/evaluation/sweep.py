@@ -28,7 +28,14 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from sc3jax import agents
-from sc3jax.evaluation.evaluate import episode_metrics, evaluate_stacked, summarize
+from sc3jax.evaluation.evaluate import (
+    episode_metrics,
+    evaluate_stacked,
+    masked_episode_cost,
+    paired_stats,
+    paired_verdict,
+    summarize,
+)
 from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario, stack
 from sc3jax.schemes.prescient import Prescient
 from sc3jax.schemes.registry import bind, get_scheme
@@ -153,14 +160,17 @@ def run_sweep(
     chunk_size: int = 8,
     stop_after_chunks: int | None = None,
     progress: bool = True,
-    drl: Callable[[list[dict], Scenario, Array], list[dict]] | None = None,
+    drl: Callable[..., tuple[list[dict], dict[str, np.ndarray]]] | None = None,
+    paired_vs: str = "greedy",
 ) -> list[dict]:
     """Evaluate `schemes` on every grid point; returns rows (one per point and scheme).
 
     Chunks of `chunk_size` points are evaluated as one sharded program per
     scheme; each finished chunk goes to `out_dir/chunks/` at once, and a rerun
     with the same grid and settings skips finished chunks. `stop_after_chunks`
-    stops early (to test resuming). `drl(points, scenarios, key, bounds) -> rows`
+    stops early (to test resuming). Every row of a scheme gets its paired difference to
+    `paired_vs` on the same draws (`paired_vs`, `diff_mean`, `diff_ci95`, `verdict`;
+    when that scheme is evaluated). `drl(points, scenarios, key, bounds) -> (rows, costs)`
     trains and evaluates agents on a chunk when "drl" is among the schemes; it also
     evaluates the `prescient` bounds among the schemes (`bounds`, names), with the trained
     agents among their starts, so that no agent of the sweep beats the bound's optimiser
@@ -204,21 +214,41 @@ def run_sweep(
         chunk_scn = scenarios[c * chunk_size : (c + 1) * chunk_size]
         padded = _pad(chunk_scn, chunk_size)
         stacked = shard_stack(padded, mesh)
-        chunk_rows = []
+        chunk_rows, costs = [], {}
         for name in schemes:
             if name == "drl":
-                chunk_rows += drl(chunk_points, stacked, key, bounds)
+                drl_rows, drl_costs = drl(chunk_points, stacked, key, bounds)
+                chunk_rows += drl_rows
+                costs.update(drl_costs)
                 continue
             if name in bounds:
                 continue  # evaluated by drl, with the agents among its starts
             summary = jax.device_get(evaluate_stacked(stacked, name, key, episodes))
             chunk_rows += _rows(chunk_points, name, summary, seeds=1)
+            costs[name] = summary["episode_cost"]
+        _add_paired(chunk_rows, costs, paired_vs)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps({"fingerprint": fingerprint, "rows": chunk_rows}))
         tmp.replace(path)  # atomic: a killed run never leaves a half-written chunk
         rows += chunk_rows
         done_now += 1
     return rows
+
+
+def _add_paired(rows: list[dict], costs: dict[str, np.ndarray], reference: str) -> None:
+    """Paired difference to `reference` (same points, same draws) on each row of a scheme
+    whose per-episode costs (points, episodes) are in `costs`; rows in chunk point order."""
+    if reference not in costs:
+        return
+    index: dict[str, int] = {}
+    for row in rows:
+        name = row["scheme"]
+        i = index[name] = index.get(name, -1) + 1
+        if name not in costs:
+            continue
+        mean, ci, _ = paired_stats(costs[name][i], costs[reference][i])
+        row.update(paired_vs=reference, diff_mean=mean, diff_ci95=ci,
+                   verdict=paired_verdict(mean, ci))  # fmt: skip
 
 
 def _is_prescient(name: str) -> bool:
@@ -264,12 +294,14 @@ def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, see
         starts = tuple(agents.as_scheme(jax.tree.map(lambda a, i=i: a[i], point_states), config)
                        for i in range(seeds))  # fmt: skip
         bound = bind(name).replace(params=starts)
-        return summarize(episode_metrics(scn, bound, eval_key, episodes))
+        metrics = episode_metrics(scn, bound, eval_key, episodes)
+        return {**summarize(metrics), "episode_cost": masked_episode_cost(metrics)}
 
     bound_summaries = {
         name: jax.vmap(functools.partial(bound_summary, name))(by_point, point_scenarios)
         for name in bounds
     }
+    pooled["episode_cost"] = masked_episode_cost(_pool_seeds(metrics, points, seeds))
     return states, curves, per_seed, pooled, bound_summaries
 
 
@@ -302,9 +334,11 @@ def drl_runner(
         for i in range(seeds):
             sub = {k: v[i::seeds][: len(points)] for k, v in per_seed.items()}
             rows += _rows(points, f"{name}_seed{i}", sub, seeds=1)
+        costs = {name: pooled["episode_cost"]}
         for bound, summary in bound_summaries.items():
             rows += _rows(points, bound, {k: v[: len(points)] for k, v in summary.items()}, 1)
-        return rows
+            costs[bound] = summary["episode_cost"]
+        return rows, costs
 
     # Part of run_sweep's chunk fingerprint: chunks of another agent config are not reused.
     run.settings = {"config": dataclasses.asdict(config), "seeds": seeds, "episodes": episodes,
