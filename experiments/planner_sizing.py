@@ -2,7 +2,7 @@
 and the `prescient` bound's gap by restarts (model §3.8, §3.9).
 
     python -m experiments.planner_sizing [--quick] [--out DIR] [--seed 0] [--episodes N]
-                                         [--b-max HZ]
+                                         [--b-max HZ] [--specs mpc:H=5,S=16 ...]
 
 On the paper scenario at --b-max (50 kHz), every configuration is evaluated on the same
 draws as `greedy`; the table gives the cost, its paired difference to greedy (95% CI)
@@ -44,6 +44,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     def add(p: argparse.ArgumentParser) -> None:
         p.add_argument("--episodes", type=int, default=None, help="default 500 (--quick 8)")
         p.add_argument("--b-max", type=float, default=50e3, help="bandwidth budget in Hz")
+        p.add_argument("--specs", nargs="+", default=None,
+                       help="only these specs (greedy, the reference, is added)")  # fmt: skip
 
     args = setup.parse_args(__doc__.splitlines()[0], argv, add)
     episodes = args.episodes or (8 if args.quick else 500)
@@ -52,7 +54,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out = setup.out_dir(args, NAME)
     clock = setup.RunClock()
     rows, greedy = [], None
-    for spec in specs(args.quick):
+    chosen = specs(args.quick) if args.specs is None else ["greedy", *args.specs]
+    for spec in dict.fromkeys(chosen):
         result, compile_s, run_s = evaluate_timed(scenario, spec, key, episodes)
         greedy = greedy or result
         diff = paired_difference(result, greedy)
