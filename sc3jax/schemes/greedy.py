@@ -13,7 +13,7 @@ import numpy as np
 from sc3jax.loop import channel, env
 from sc3jax.loop.env import EnvState
 from sc3jax.loop.scenario import Scenario
-from sc3jax.schemes.planning import ZERO_SHARE, mirror_descent
+from sc3jax.schemes.planning import ZERO_SHARE, mirror_descent, nan_last
 from sc3jax.schemes.rates import MAX_ENUMERATED_SENSORS, all_subsets, rate_fns, rising_branch
 from sc3jax.schemes.registry import register
 
@@ -166,5 +166,5 @@ def greedy_descent(
     fixed = bandwidth(fixed)
     B = jnp.concatenate([fixed, bandwidth(W)])  # the first fixed wins ties (and all-NaN)
     f = jnp.concatenate([value(fixed), f])
-    best = jnp.argmin(jnp.where(jnp.isnan(f), jnp.inf, f))
+    best = jnp.argmin(nan_last(f))
     return jnp.where(B[best] > ZERO_SHARE * s.B_max, B[best], 0.0)

@@ -82,10 +82,10 @@ class MPC:
         corners = jnp.asarray(planning.subset_corners(K), state.h2.dtype)
         W_corners = jnp.repeat(corners[:, None, :], 1 + self.paths * later, axis=1)
         f_corners = jax.vmap(objective)(W_corners)
-        W0 = jnp.stack([W_greedy, W_corners[jnp.argmin(jnp.nan_to_num(f_corners, nan=jnp.inf))]])
+        W0 = jnp.stack([W_greedy, W_corners[jnp.argmin(planning.nan_last(f_corners))]])
         f_greedy = objective(W_greedy)
         W, f = planning.mirror_descent(value_and_grad, W0, self.iterations)
-        best = jnp.argmin(jnp.where(jnp.isnan(f), jnp.inf, f))
+        best = jnp.argmin(planning.nan_last(f))
         return split(W[best])[0], f[best], f_greedy
 
     def _greedy_start(

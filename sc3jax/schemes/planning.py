@@ -175,6 +175,11 @@ def mirror_descent(
     return W, f
 
 
+def nan_last(f: Array) -> Array:
+    """Costs with NaN replaced by +inf, so that argmin / argsort never pick a NaN."""
+    return jnp.where(jnp.isnan(f), jnp.inf, f)
+
+
 def batched_value_and_grad(
     objective: Callable[[Array], Array],
 ) -> Callable[[Array], tuple[Array, Array]]:

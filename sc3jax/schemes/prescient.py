@@ -69,7 +69,8 @@ class Prescient:
         return replay
 
     def plan(self, params: Any, key: Array, scenario: Scenario) -> tuple[Array, Array, Array]:
-        """(B (horizon, K), its summed expected cost, the costs of the start sequences).
+        """(B (horizon, K), its summed expected cost, the summed expected costs of the
+        sequences the start schemes play in this episode).
 
         Args:
           params: a tuple of extra start `BoundScheme`s (causal), or None.
@@ -97,16 +98,15 @@ class Prescient:
             jnp.repeat(corners[:, None, :], s.horizon, axis=1),
         ])  # fmt: skip
         f_candidates = jax.vmap(objective)(candidates)
-        order = jnp.argsort(jnp.where(jnp.isnan(f_candidates), jnp.inf, f_candidates))
+        order = jnp.argsort(planning.nan_last(f_candidates))
         top = order[: min(self.descents, candidates.shape[0])]
         W, f = planning.mirror_descent(planning.batched_value_and_grad(objective),
                                        candidates[top], self.iterations)  # fmt: skip
-        best = jnp.argmin(jnp.where(jnp.isnan(f), jnp.inf, f))
-        return (
-            planning.share_bandwidth(W[best], peaks, s.B_max),
-            f[best],
-            f_candidates[: len(played)],
-        )
+        best = jnp.argmin(planning.nan_last(f))
+        f_played = jax.vmap(lambda B: planning.sequence_cost(B, h2, start.P, start.xhat, s)[0])(
+            jnp.stack(played)
+        )  # each start's own sequence, exactly as played
+        return planning.share_bandwidth(W[best], peaks, s.B_max), f[best], f_played
 
 
 def prescient_scheme(
