@@ -138,9 +138,10 @@ def figure_sweep(
 
 
 def sweep_config(result: SweepResult, spec: SweepSpec) -> dict[str, Any]:
-    """What a figure's JSON records about its sweep."""
+    """What a figure's JSON records about its sweep (the sweep directory relative to the
+    output directory's parent: no path of the machine that ran it)."""
     return {"grid": result.grid.to_dict(), "schemes": list(spec.schemes),
-            **result.settings, "sweep_dir": str(result.sweep_dir),
+            **result.settings, "sweep_dir": Path(*result.sweep_dir.parts[-3:]).as_posix(),
             "reused_sweep": result.reused, "sweep_seconds": result.seconds}  # fmt: skip
 
 
