@@ -20,6 +20,13 @@ from sc3jax.schemes.mpc import MPC
 from sc3jax.schemes.prescient import Prescient, prescient_scheme
 
 
+def _two_sensors(**fields):
+    """The paper system seen by its first two sensors (smaller programs: faster compiles)."""
+    base = paper_scenario()
+    return paper_scenario(C=np.asarray(base.C)[:2], sigma_w2=np.asarray(base.sigma_w2)[:2],
+                          g=np.asarray(base.g)[:2], p=np.asarray(base.p)[:2], **fields)  # fmt: skip
+
+
 def _states(key, s, n, steps=3):
     """States after a reset and a few equal-allocation cycles, one per key."""
 
@@ -107,7 +114,7 @@ _PLAN = jax.jit(
 
 @pytest.fixture(scope="module")
 def mpc_states():
-    s = paper_scenario(B_max=50e3)
+    s = _two_sensors(B_max=20e3)
     return (
         s,
         _states(jax.random.PRNGKey(8), s, 24, steps=4),
@@ -127,9 +134,11 @@ def test_mpc_with_horizon_one_is_greedy(mpc_states):
     assert np.all(np.asarray(B).sum(-1) <= s.B_max * (1 + 1e-5)) and np.all(np.asarray(B) >= 0)
 
 
-@pytest.mark.slow  # its own compilation of a 3-cycle, 2-path plan (~1 min)
-def test_mpc_never_worse_than_its_greedy_start_and_meets_the_budget(mpc_states):
-    s, states, keys = mpc_states
+@pytest.mark.slow  # its own compilation of a 3-cycle, 2-path plan on the 4-sensor system
+def test_mpc_never_worse_than_its_greedy_start_and_meets_the_budget():
+    s = paper_scenario(B_max=50e3)
+    states = _states(jax.random.PRNGKey(8), s, 24, steps=4)
+    keys = jax.random.split(jax.random.PRNGKey(9), 24)
     B, f, f_greedy = _PLAN(MPC(horizon=3, paths=2), keys, states, s)
     assert np.all(np.isfinite(f)) and np.all(f <= f_greedy * (1 + 1e-6))
     assert np.mean(f < f_greedy * (1 - 1e-4)) > 0.25  # the lookahead changes decisions
@@ -182,8 +191,8 @@ def test_prescient_is_below_every_start_on_every_episode(B_max, agent):
 
 
 def test_prescient_replay_reproduces_its_objective():
-    s = paper_scenario(B_max=40e3, horizon=SHORT)
-    bound = prescient_scheme(starts=("greedy",), iterations=20, descents=2)
+    s = _two_sensors(B_max=15e3, horizon=SHORT)
+    bound = prescient_scheme(starts=("equal",), iterations=20, descents=2)
     key = jax.random.PRNGKey(11)
     keys = jax.random.split(key, 8)
     _, f, _ = jax.vmap(bound.factory.plan, in_axes=(None, 0, None))((), keys, s)
@@ -195,9 +204,9 @@ def test_prescient_replay_reproduces_its_objective():
     )
     np.testing.assert_allclose(exp * SHORT, f, rtol=1e-4)
     np.testing.assert_allclose(result.expected_cost, np.mean(f) / SHORT, rtol=1e-4)
-    greedy_result = evaluate(s, "greedy", key, episodes=8)
-    assert result.expected_cost <= greedy_result.expected_cost
-    d = paired_difference(result, greedy_result)
+    equal = evaluate(s, "equal", key, episodes=8)
+    assert result.expected_cost < equal.expected_cost
+    d = paired_difference(result, equal)
     assert d.episodes == 8 and np.isfinite(d.diff_mean)
 
 

@@ -38,7 +38,9 @@ def _states(key, s, n, steps=3):
 
 #: jit + vmap of every scheme over states (scenario traced: one compilation per shape/dtype)
 _BATCHED = {
-    name: jax.jit(jax.vmap(fn, in_axes=(None, 0, None))) for name, fn in schemes.SCHEMES.items()
+    name: jax.jit(jax.vmap(fn, in_axes=(None, 0, None)))
+    for name, fn in schemes.SCHEMES.items()
+    if name != "prescient"  # non-causal: plans per episode (tests/test_planners.py)
 }
 
 

@@ -35,8 +35,9 @@ from sc3jax.loop.scenario import Scenario
 Array = jax.Array
 Scheme = Callable[[Array, EnvState, Scenario], Array]
 
-#: name -> scheme, in registration order (the order tables list them in).
-SCHEMES: dict[str, Scheme] = {}
+#: name -> scheme, in registration order (the order tables list them in); a non-causal
+#: family's default member (`prescient`) is a `BoundScheme`.
+SCHEMES: dict[str, Any] = {}
 
 
 def register(name: str) -> Callable[[Scheme], Scheme]:
