@@ -70,6 +70,15 @@ class SchemeFamily:
     params: dict[str, tuple[str, type, float, float]]
 
     def make(self, name: str, spec: str) -> Any:
+        """The member of settings `spec` ("P1=v1,P2=v2"; "" for the defaults).
+
+        Args:
+          name: the family's name (for messages).
+          spec: comma-separated settings, each checked against its type and range.
+
+        Returns:
+          ``factory(**settings)``; a `ValueError` names a bad setting and its range.
+        """
         values: dict[str, Any] = {}
         for item in filter(None, (part.strip() for part in spec.split(","))):
             short, sep, text = item.partition("=")
