@@ -4,12 +4,12 @@ a scheme, vmap = separate runs."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import offpolicy_checks
 import pytest
 
 from sc3jax import agents
 from sc3jax.agents import sac
-from sc3jax.evaluation import evaluate
-from sc3jax.loop import env, wrappers
+from sc3jax.loop import env
 from sc3jax.loop import scenario as sc
 
 #: A tiny learning run (reward "expected", scale 0.1, the figure's option), starting at
@@ -27,11 +27,6 @@ TINY = agents.SACConfig(total_steps=200, log_every=100, learning_starts=50, batc
 @pytest.fixture(scope="module")
 def small_scenario():
     return sc.paper_scenario(B_max=40e3, horizon=20)
-
-
-def _random_scheme(key, state, scenario):
-    a = jax.random.uniform(key, (scenario.num_sensors,), minval=-1.0, maxval=1.0)
-    return wrappers.action_to_bandwidth(a, scenario.B_max)
 
 
 def test_trains_and_acts(small_scenario):
@@ -58,35 +53,9 @@ def test_trains_and_acts(small_scenario):
 
 @pytest.mark.slow  # ~1-2 min: 2000 steps with a gradient step each, two evaluations
 def test_learns_better_than_random(small_scenario):
-    config = LEARN
-    state, metrics = agents.train(jax.random.key(0), small_scenario, config)
-    np.testing.assert_array_equal(np.asarray(metrics["env_steps"]), [500, 1000, 1500, 2000])
-    for k, v in metrics.items():
-        assert np.all(np.isfinite(np.asarray(v))), k
-    key = jax.random.key(123)
-    agent = evaluate(small_scenario, agents.as_scheme(state, config, "sac"), key, 200)
-    rand = evaluate(small_scenario, _random_scheme, key, 200, name="random")
-    assert agent.scheme == "sac"
-    assert np.isfinite(agent.cost_mean)
-    assert agent.cost_mean < rand.cost_mean, (agent.cost_mean, rand.cost_mean)
+    offpolicy_checks.check_learns_better_than_random(small_scenario, LEARN, "sac")
 
 
 @pytest.mark.slow  # ~30 s: two programs to compile (batched and unbatched)
 def test_vmap_equals_separate_runs(small_scenario):
-    config = SHORT
-    keys = jax.random.split(jax.random.key(5), 2)
-    fast = agents.FAST_COMPILE  # ~half the compile time; these runs are short
-    states, metrics = agents.train_many(keys, small_scenario, config, fast)
-    assert agents.num_agents(states) == 2
-    for i in range(2):
-        s, m = agents.train(keys[i], small_scenario, config, fast)
-        for k in m:
-            np.testing.assert_allclose(
-                np.asarray(metrics[k][i]), np.asarray(m[k]), rtol=2e-4, atol=2e-5, err_msg=k
-            )
-        a = jax.tree.leaves(agents.select_agent(states, i).learner.actor_params)
-        for x, y in zip(a, jax.tree.leaves(s.learner.actor_params), strict=True):
-            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
-    assert np.all(np.isfinite(np.asarray(metrics["cost"])))
-    assert np.all(np.isfinite(np.asarray(metrics["critic_loss"])))
-    assert int(states.buffer.size[0]) == config.capacity == 120
+    offpolicy_checks.check_vmap_equals_separate_runs(small_scenario, SHORT)

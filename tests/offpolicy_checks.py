@@ -1,0 +1,48 @@
+"""Checks shared by the SAC and TD3 tests (one body, two agents)."""
+
+import jax
+import numpy as np
+
+from sc3jax import agents
+from sc3jax.evaluation import evaluate
+from sc3jax.loop import wrappers
+
+
+def random_scheme(key, state, scenario):
+    """Uniform random actions through the allocation map (the floor a learner must beat)."""
+    a = jax.random.uniform(key, (scenario.num_sensors,), minval=-1.0, maxval=1.0)
+    return wrappers.action_to_bandwidth(a, scenario.B_max)
+
+
+def check_learns_better_than_random(scenario, config, name):
+    """Finite metrics at the logged steps, and the trained agent beats random actions."""
+    state, metrics = agents.train(jax.random.key(0), scenario, config)
+    np.testing.assert_array_equal(np.asarray(metrics["env_steps"]), [500, 1000, 1500, 2000])
+    for k, v in metrics.items():
+        assert np.all(np.isfinite(np.asarray(v))), k
+    key = jax.random.key(123)
+    agent = evaluate(scenario, agents.as_scheme(state, config, name), key, 200)
+    rand = evaluate(scenario, random_scheme, key, 200, name="random")
+    assert agent.scheme == name
+    assert np.isfinite(agent.cost_mean)
+    assert agent.cost_mean < rand.cost_mean, (agent.cost_mean, rand.cost_mean)
+
+
+def check_vmap_equals_separate_runs(scenario, config):
+    """Two seeds trained at once equal the two single runs (metrics and actor parameters)."""
+    keys = jax.random.split(jax.random.key(5), 2)
+    fast = agents.FAST_COMPILE  # ~half the compile time; these runs are short
+    states, metrics = agents.train_many(keys, scenario, config, fast)
+    assert agents.num_agents(states) == 2
+    for i in range(2):
+        s, m = agents.train(keys[i], scenario, config, fast)
+        for k in m:
+            np.testing.assert_allclose(
+                np.asarray(metrics[k][i]), np.asarray(m[k]), rtol=2e-4, atol=2e-5, err_msg=k
+            )
+        a = jax.tree.leaves(agents.select_agent(states, i).learner.actor_params)
+        for x, y in zip(a, jax.tree.leaves(s.learner.actor_params), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
+    assert np.all(np.isfinite(np.asarray(metrics["cost"])))
+    assert np.all(np.isfinite(np.asarray(metrics["critic_loss"])))
+    assert int(states.buffer.size[0]) == config.capacity == 120
