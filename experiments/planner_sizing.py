@@ -22,8 +22,8 @@ from experiments import setup
 NAME = "planner_sizing"
 HORIZONS = (1, 2, 3, 5)
 PATHS = (1, 4, 16)
-#: The bound's restarts: the default, then more descent steps and more descending candidates.
-PRESCIENT_SPECS = ("prescient", "prescient:iters=400", "prescient:iters=400,descents=8")
+#: The bound's restarts: the default, then more descent steps and every candidate descending.
+PRESCIENT_SPECS = ("prescient", "prescient:iters=200", "prescient:iters=200,descents=1024")
 
 
 def specs(quick: bool) -> list[str]:

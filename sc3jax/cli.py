@@ -207,14 +207,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     _write_metrics_csv(out / "metrics.csv", metrics)
 
     eval_key = jax.random.PRNGKey(args.eval_seed)
-    seeds = [
-        evaluate(scenario, agents.as_scheme(agents.select_agent(states, i), config), eval_key,
-                 episodes=args.episodes, name=f"drl_seed{i}")
-        for i in range(args.seeds)
-    ]  # fmt: skip
-    # a prescient bound also starts from the sequences of the agents just trained
-    trained = tuple(agents.as_scheme(agents.select_agent(states, i), config)
+    trained = tuple(agents.as_scheme(agents.select_agent(states, i), config, f"drl_seed{i}")
                     for i in range(args.seeds))  # fmt: skip
+    seeds = [evaluate(scenario, agent, eval_key, episodes=args.episodes) for agent in trained]
+    # a prescient bound also starts from the sequences of the agents just trained
     baselines = [evaluate(scenario, _with_agents(n, trained), eval_key, episodes=args.episodes,
                           name=n) for n in args.baselines]  # fmt: skip
     results = [pooled("drl", seeds), *seeds, *baselines]

@@ -10,7 +10,8 @@ import pytest
 
 from sc3jax import agents, schemes
 from sc3jax.evaluation import evaluate, paired_difference
-from sc3jax.evaluation.evaluate import rollout
+from sc3jax.evaluation.evaluate import _evaluate_jit, episode_metrics, rollout
+from sc3jax.evaluation.sweep import Grid, run_sweep
 from sc3jax.loop import env
 from sc3jax.loop.scenario import paper_scenario
 from sc3jax.schemes import planning
@@ -55,6 +56,26 @@ def test_posterior_matches_the_filter_and_is_finite_for_silent_sensors(x64):
     # with no bandwidth at all the posterior is the prior
     none = jax.vmap(lambda st: planning.posterior(st.P, st.xhat, st.h2, jnp.zeros(4), s))(states)
     np.testing.assert_allclose(none, states.P, rtol=1e-12)
+
+
+def test_posterior_above_the_unrolled_size_matches_the_filter_and_its_gradient(x64):
+    s = paper_scenario(system="k10", B_max=75e3)
+    assert s.num_sensors > planning.MAX_UNROLLED_SENSORS  # the Gauss–Jordan loop
+    states = _states(jax.random.PRNGKey(8), s, 6)
+    B = jax.random.dirichlet(jax.random.PRNGKey(9), jnp.ones(10), (6,)) * s.B_max
+    B = B.at[:3, :4].set(0.0)
+    got = jax.vmap(lambda st, b: planning.posterior(st.P, st.xhat, st.h2, b, s))(states, B)
+    want = jax.vmap(lambda st, b: env.posterior_cov(b, st, s))(states, B)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+    state = jax.tree.map(lambda a: a[0], states)
+
+    def f(b):
+        return planning.expected_cost(planning.posterior(state.P, state.xhat, state.h2, b, s), s)
+
+    direction = jax.random.normal(jax.random.PRNGKey(10), (10,), jnp.float64)
+    h = 1e-3 * float(s.B_max) / 10
+    fd = (f(B[4] + h * direction) - f(B[4] - h * direction)) / (2 * h)
+    np.testing.assert_allclose(jnp.sum(jax.grad(f)(B[4]) * direction), fd, rtol=1e-5)
 
 
 def test_sequence_cost_gradient_matches_finite_differences(x64):
@@ -199,15 +220,44 @@ def test_prescient_replay_reproduces_its_objective():
     result = evaluate(s, bound, key, episodes=8)
     # the evaluator's episode keys are split(key, episodes): the replay's expected cost is
     # the planned one (Joseph-form filter vs the planner's recursion: float32 rounding)
-    exp = jax.vmap(lambda k: rollout(k, s, schemes.episode_scheme(bound, k, s))["expected_cost"])(
-        keys
-    )
+    exp = jax.vmap(
+        lambda k: rollout(k, s, schemes.episode_scheme(bound, k, s)[0])["expected_cost"]
+    )(keys)
     np.testing.assert_allclose(exp * SHORT, f, rtol=1e-4)
     np.testing.assert_allclose(result.expected_cost, np.mean(f) / SHORT, rtol=1e-4)
     equal = evaluate(s, "equal", key, episodes=8)
     assert result.expected_cost < equal.expected_cost
     d = paired_difference(result, equal)
     assert d.episodes == 8 and np.isfinite(d.diff_mean)
+
+
+def test_prescient_start_episodes_are_the_start_schemes_own_evaluation():
+    s = _two_sensors(B_max=15e3, horizon=SHORT)
+    extra = (schemes.bind("sensing", "x"), schemes.bind("communication", "x"))
+    bound = prescient_scheme(*extra, starts=("equal",), iterations=2, descents=1)
+    key = jax.random.PRNGKey(4)
+    _, starts = episode_metrics(s, bound, key, 6, with_starts=True)
+    assert list(starts) == ["equal", "x", "x#2"]  # a repeated name gets its position
+    for name, own in (("equal", "equal"), ("x", "sensing"), ("x#2", "communication")):
+        alone = episode_metrics(s, own, key, 6)
+        np.testing.assert_allclose(starts[name]["cost"], alone["cost"], rtol=1e-5)
+        np.testing.assert_array_equal(starts[name]["finite"], alone["finite"])
+
+
+@pytest.mark.slow  # compiles greedy and a prescient bound on the paper system
+def test_sweep_reads_a_bounds_starts_from_its_episodes(tmp_path):
+    grid = Grid(axes={"B_max": (30e3, 60e3)}, overrides={"horizon": SHORT})
+    names = ["equal", "greedy", "prescient:mpc=0,iters=2,descents=1"]
+    before = _evaluate_jit._cache_size()
+    rows = run_sweep(grid, names, tmp_path, episodes=6, chunk_size=2, progress=False)
+    assert _evaluate_jit._cache_size() == before + 2  # greedy is not evaluated on its own
+    assert [r["scheme"] for r in rows] == [n for n in names for _ in range(2)]
+    key = jax.random.PRNGKey(0)
+    for i, scenario in enumerate(grid.scenario(p) for p in grid.points()):
+        alone = evaluate(scenario, "greedy", key, episodes=6)
+        row = [r for r in rows if r["scheme"] == "greedy"][i]
+        np.testing.assert_allclose(row["cost_mean"], alone.cost_mean, rtol=1e-5)
+        assert row["verdict"] == "ties" and row["diff_mean"] == 0.0
 
 
 def test_prescient_needs_the_innovation_signal_variance():

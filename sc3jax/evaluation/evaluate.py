@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sc3jax.loop.env import EnvState
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes.episode import run_episode
 from sc3jax.schemes.registry import BoundScheme, Scheme, bind, episode_scheme
@@ -45,13 +46,17 @@ RESULT_KEYS = (
 
 def rollout(key: Array, scenario: Scenario, scheme: Scheme) -> dict[str, Array]:
     """One full-horizon episode (`schemes.episode.run_episode`); per-episode means of the
-    model §1.8 metrics.
+    model §1.8 metrics (`episode_means`)."""
+    return episode_means(*run_episode(key, scenario, scheme), scenario)
+
+
+def episode_means(state: EnvState, info: dict[str, Array], scenario: Scenario) -> dict:
+    """Per-episode metrics of one `run_episode` output (final state, per-cycle info).
 
     Returns per-cycle means over the episode of cost, state_cost, input_cost,
     throughput (total bits per cycle, Σ_k D_k), bandwidth_share (K,) = B_k/B_max,
     expected_cost (tr(M P_t)), plus `diverged` and `finite` flags.
     """
-    state, info = run_episode(key, scenario, scheme)
     per_cycle = {name: info[name] for name in ("cost", "state_cost", "input_cost", "expected_cost")}
     per_cycle["throughput"] = jnp.sum(info["throughput"], axis=-1)
     per_cycle["bandwidth_share"] = info["bandwidth"] / scenario.B_max
@@ -61,16 +66,30 @@ def rollout(key: Array, scenario: Scenario, scheme: Scheme) -> dict[str, Array]:
 
 
 def episode_metrics(
-    scenario: Scenario, scheme: Scheme | BoundScheme, key: Array, episodes: int
-) -> dict:
+    scenario: Scenario,
+    scheme: Scheme | BoundScheme,
+    key: Array,
+    episodes: int,
+    with_starts: bool = False,
+) -> dict | tuple[dict, dict[str, dict]]:
     """Per-episode metrics of `episodes` episodes, vmapped (pure; jit/vmap over scenarios).
 
     A non-causal `BoundScheme` (the `prescient` bound) makes its scheme from each episode's
     key (`schemes.registry.episode_scheme`); every other scheme is the same in all episodes.
+    With `with_starts`, returns (metrics, {start scheme name: its metrics}): the episodes a
+    non-causal bound's start schemes played while it planned, which are these schemes' own
+    evaluation on the same keys (none for a causal scheme).
     """
     bound = bind(scheme)
     keys = jax.random.split(key, episodes)
-    return jax.vmap(lambda k: rollout(k, scenario, episode_scheme(bound, k, scenario)))(keys)
+
+    def one(k: Array) -> tuple[dict, dict[str, dict]]:
+        played, starts = episode_scheme(bound, k, scenario)
+        means = {name: episode_means(*run, scenario) for name, run in starts.items()}
+        return rollout(k, scenario, played), means
+
+    metrics, starts = jax.vmap(one)(keys)
+    return (metrics, starts) if with_starts else metrics
 
 
 def summarize(metrics: dict[str, Array]) -> dict[str, Array]:
@@ -120,9 +139,14 @@ def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episo
     return summarize(metrics), metrics["cost"]
 
 
-def _summary(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
-    metrics = episode_metrics(scenario, bound, key, episodes)
+def summarize_with_costs(metrics: dict[str, Array]) -> dict[str, Array]:
+    """`summarize` and the per-episode costs for pairing (`masked_episode_cost`)."""
     return {**summarize(metrics), "episode_cost": masked_episode_cost(metrics)}
+
+
+def _summary(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
+    metrics, starts = episode_metrics(scenario, bound, key, episodes, with_starts=True)
+    return summarize_with_costs(metrics), {n: summarize_with_costs(m) for n, m in starts.items()}
 
 
 def masked_episode_cost(metrics: dict[str, Array]) -> Array:
@@ -212,12 +236,22 @@ def evaluate_timed(
 
 
 def evaluate_stacked(
-    scenarios: Scenario, scheme: str | Scheme | BoundScheme, key: Array, episodes: int
-) -> dict[str, Array]:
+    scenarios: Scenario,
+    scheme: str | Scheme | BoundScheme,
+    key: Array,
+    episodes: int,
+    with_starts: bool = False,
+) -> dict[str, Array] | tuple[dict[str, Array], dict[str, dict[str, Array]]]:
     """Summaries (model §7) of one scheme on every scenario of a stack (leading axis),
-    each on the same draws; the same compiled evaluation as `evaluate`, vmapped."""
+    each on the same draws; the same compiled evaluation as `evaluate`, vmapped.
+
+    With `with_starts`, returns (summaries, {start name: summaries}): for a non-causal bound,
+    the summaries of the schemes it started from (`episode_metrics`), evaluated on the same
+    keys in the same program, so a sweep need not evaluate them again.
+    """
     check_episodes(episodes)
-    return _evaluate_jit(scenarios, bind(scheme), key, episodes, True)
+    summary, starts = _evaluate_jit(scenarios, bind(scheme), key, episodes, True)
+    return (summary, starts) if with_starts else summary
 
 
 def pooled(name: str, results: list[EvalResult]) -> EvalResult:

@@ -35,10 +35,11 @@ from sc3jax.evaluation.evaluate import (
     paired_stats,
     paired_verdict,
     summarize,
+    summarize_with_costs,
 )
 from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario, stack
 from sc3jax.schemes.prescient import Prescient
-from sc3jax.schemes.registry import bind, get_scheme
+from sc3jax.schemes.registry import FixedScheme, bind, get_scheme, scheme_names
 
 Array = jax.Array
 
@@ -174,7 +175,9 @@ def run_sweep(
     trains and evaluates agents on a chunk when "drl" is among the schemes; it also
     evaluates the `prescient` bounds among the schemes (`bounds`, names), with the trained
     agents among their starts, so that no agent of the sweep beats the bound's optimiser
-    on its objective.
+    on its objective. A scheme among a bound's registered starts (greedy, mpc) takes its rows
+    from the episodes it played while the bound planned (the same keys, the evaluator's own
+    episode mechanism), so it is not evaluated twice.
     """
     for name in schemes:
         if name != "drl":
@@ -189,9 +192,13 @@ def run_sweep(
     chunk_dir.mkdir(parents=True, exist_ok=True)
     mesh = grid_mesh()
     chunk_size = math.ceil(chunk_size / mesh.size) * mesh.size  # divides over the devices
-    fingerprint = _fingerprint({"grid": grid.to_dict(), "schemes": list(schemes), "seed": seed,
-                                "episodes": episodes, "chunk_size": chunk_size,
-                                "drl": getattr(drl, "settings", None)})  # fmt: skip
+    payload = {"grid": grid.to_dict(), "schemes": list(schemes), "seed": seed,
+               "episodes": episodes, "chunk_size": chunk_size,
+               "drl": getattr(drl, "settings", None)}  # fmt: skip
+    family_settings = {n: s for n in schemes if (s := _family_settings(n)) is not None}
+    if family_settings:  # a family's defaults (e.g. prescient's descents) change its rows
+        payload["family_settings"] = family_settings
+    fingerprint = _fingerprint(payload)
     key = jax.random.PRNGKey(seed)
     num_chunks = math.ceil(len(points) / chunk_size)
     rows: list[dict] = []
@@ -215,17 +222,24 @@ def run_sweep(
         padded = _pad(chunk_scn, chunk_size)
         stacked = shard_stack(padded, mesh)
         chunk_rows, costs = [], {}
+        if drl is not None:
+            drl_rows, drl_costs = drl(chunk_points, stacked, key, bounds)
+            chunk_rows += drl_rows
+            costs.update(drl_costs)
+        for name in [n for n in schemes if _is_prescient(n) and n not in bounds]:
+            summary, starts = jax.device_get(
+                evaluate_stacked(stacked, name, key, episodes, with_starts=True)
+            )
+            for scheme, scheme_summary in {name: summary, **starts}.items():
+                chunk_rows += _rows(chunk_points, scheme, scheme_summary, seeds=1)
+                costs[scheme] = scheme_summary["episode_cost"]
         for name in schemes:
-            if name == "drl":
-                drl_rows, drl_costs = drl(chunk_points, stacked, key, bounds)
-                chunk_rows += drl_rows
-                costs.update(drl_costs)
-                continue
-            if name in bounds:
-                continue  # evaluated by drl, with the agents among its starts
+            if name == "drl" or name in costs:
+                continue  # trained by drl, or a bound or a bound's start (its own episodes)
             summary = jax.device_get(evaluate_stacked(stacked, name, key, episodes))
             chunk_rows += _rows(chunk_points, name, summary, seeds=1)
             costs[name] = summary["episode_cost"]
+        chunk_rows = _in_scheme_order(chunk_rows, schemes)
         _add_paired(chunk_rows, costs, paired_vs)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps({"fingerprint": fingerprint, "rows": chunk_rows}))
@@ -233,6 +247,16 @@ def run_sweep(
         rows += chunk_rows
         done_now += 1
     return rows
+
+
+def _in_scheme_order(rows: list[dict], schemes: Sequence[str]) -> list[dict]:
+    """Rows in the order of `schemes` (a trainer's rows, e.g. drl_seed<i>, where "drl" is),
+    without the rows of a bound's start schemes that are not among `schemes`."""
+    registered = set(scheme_names())
+    kept = [r for r in rows if r["scheme"] in schemes or r["scheme"] not in registered]
+    drl_at = list(schemes).index("drl") if "drl" in schemes else len(schemes)
+    position = {name: i for i, name in enumerate(schemes)}
+    return sorted(kept, key=lambda r: position.get(r["scheme"], drl_at))
 
 
 def _add_paired(rows: list[dict], costs: dict[str, np.ndarray], reference: str) -> None:
@@ -249,6 +273,15 @@ def _add_paired(rows: list[dict], costs: dict[str, np.ndarray], reference: str) 
         mean, ci, _ = paired_stats(costs[name][i], costs[reference][i])
         row.update(paired_vs=reference, diff_mean=mean, diff_ci95=ci,
                    verdict=paired_verdict(mean, ci))  # fmt: skip
+
+
+def _family_settings(name: str) -> dict | None:
+    """The settings of a family member (`mpc`, `prescient`: dataclasses), else None."""
+    if name == "drl":
+        return None
+    factory = bind(name).factory
+    target = factory.scheme if isinstance(factory, FixedScheme) else factory
+    return dataclasses.asdict(target) if dataclasses.is_dataclass(target) else None
 
 
 def _is_prescient(name: str) -> bool:
@@ -291,11 +324,13 @@ def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, see
     point_scenarios = jax.tree.map(lambda a: a[::seeds], scenarios)
 
     def bound_summary(name, point_states, scn):
-        starts = tuple(agents.as_scheme(jax.tree.map(lambda a, i=i: a[i], point_states), config)
-                       for i in range(seeds))  # fmt: skip
-        bound = bind(name).replace(params=starts)
-        metrics = episode_metrics(scn, bound, eval_key, episodes)
-        return {**summarize(metrics), "episode_cost": masked_episode_cost(metrics)}
+        trained = tuple(agents.as_scheme(jax.tree.map(lambda a, i=i: a[i], point_states), config,
+                                         f"drl_seed{i}") for i in range(seeds))  # fmt: skip
+        bound = bind(name).replace(params=trained)
+        metrics, starts = episode_metrics(scn, bound, eval_key, episodes, with_starts=True)
+        registered = {n: summarize_with_costs(m) for n, m in starts.items()
+                      if n in bound.factory.starts}  # fmt: skip
+        return summarize_with_costs(metrics), registered
 
     bound_summaries = {
         name: jax.vmap(functools.partial(bound_summary, name))(by_point, point_scenarios)
@@ -316,12 +351,13 @@ def drl_runner(
     agent's config) per grid point (one vmapped program over points × seeds), evaluates
     each with the deterministic actor on the evaluation draws of the baselines, and
     returns rows `name` (per-episode costs averaged over seeds, CI over episodes) and
-    `<name>_seed<i>`. For PPO, `config.action` picks the action type (e.g.
-    name="scheduling" with action="scheduling")."""
+    `<name>_seed<i>`, and the rows of the `bounds` and of their registered start schemes.
+    For PPO, `config.action` picks the action type (e.g. name="scheduling" with
+    action="scheduling")."""
 
     def run(
         points: list[dict], stacked: Scenario, key: Array, bounds: Sequence[str] = ()
-    ) -> list[dict]:
+    ) -> tuple[list[dict], dict[str, np.ndarray]]:
         P = stacked.Phi.shape[0]
         reps = jax.tree.map(lambda a: jnp.repeat(a, seeds, axis=0), stacked)
         seed_keys = jax.random.split(jax.random.key(train_seed), seeds)
@@ -335,9 +371,11 @@ def drl_runner(
             sub = {k: v[i::seeds][: len(points)] for k, v in per_seed.items()}
             rows += _rows(points, f"{name}_seed{i}", sub, seeds=1)
         costs = {name: pooled["episode_cost"]}
-        for bound, summary in bound_summaries.items():
-            rows += _rows(points, bound, {k: v[: len(points)] for k, v in summary.items()}, 1)
-            costs[bound] = summary["episode_cost"]
+        for bound, (summary, starts) in bound_summaries.items():
+            for scheme, scheme_summary in {bound: summary, **starts}.items():
+                if scheme not in costs:
+                    rows += _rows(points, scheme, scheme_summary, seeds=1)
+                    costs[scheme] = scheme_summary["episode_cost"]
         return rows, costs
 
     # Part of run_sweep's chunk fingerprint: chunks of another agent config are not reused.

@@ -54,21 +54,23 @@ def _matmul(A: Array, B: Array) -> Array:
     return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
 
 
-#: Up to this many sensors `_solve` is unrolled elimination; above it, `jnp.linalg.solve`.
-MAX_UNROLLED_SENSORS = 12
+#: Up to this many sensors `_solve` is unrolled elimination; above it, a Gauss–Jordan loop.
+MAX_UNROLLED_SENSORS = 6
 
 
 def _solve(A: Array, rhs: Array) -> Array:
     """A⁻¹ rhs for A = I + Π Y (K, K), rhs (K, n).
 
-    Gaussian elimination without pivoting, unrolled: every leading principal minor of
-    I + Π Y equals det(I + Π½ Y_k Π½) ≥ 1 and every pivot is a Schur complement of
-    I + Π½ Y Π½ ⪰ I, so ≥ 1. Batched small LAPACK solves cost ~15 µs per 4×4 system on
-    CPU; the unrolled form is elementwise work that XLA fuses across the batch.
+    Gaussian elimination without pivoting: every leading principal minor of I + Π Y equals
+    det(I + Π½ Y_k Π½) ≥ 1 and every pivot is a Schur complement of I + Π½ Y Π½ ⪰ I, so
+    ≥ 1. Batched small LAPACK solves cost ~15 µs per 4×4 system on CPU; elimination is
+    elementwise work that XLA fuses across the batch. Up to `MAX_UNROLLED_SENSORS` it is
+    unrolled (fastest); above, the unrolled program grows as K³ and K = 10 did not finish
+    compiling in 15 minutes inside the planners, so it is a K-step loop (`_gauss_jordan`).
     """
     K = A.shape[0]
     if K > MAX_UNROLLED_SENSORS:
-        return jnp.linalg.solve(A, rhs)
+        return _gauss_jordan(A, rhs)
     rows = [A[i] for i in range(K)]
     right = [rhs[i] for i in range(K)]
     for j in range(K):  # forward elimination
@@ -83,6 +85,25 @@ def _solve(A: Array, rhs: Array) -> Array:
             acc = acc - rows[i][k] * out[k]
         out[i] = acc / rows[i][i]
     return jnp.stack(out)
+
+
+def _gauss_jordan(A: Array, rhs: Array) -> Array:
+    """A⁻¹ rhs by K pivot-free Gauss–Jordan steps in a `fori_loop` (the pivots are those
+    of Gaussian elimination, ≥ 1 here: `_solve`); one-hot masks instead of dynamic
+    indexing keep each step elementwise (fusable across a vmapped batch)."""
+    K = A.shape[0]
+    eye = jnp.eye(K, dtype=A.dtype)
+
+    def step(j: Array, M: Array) -> Array:
+        mask = eye[j]
+        row = jnp.sum(mask[:, None] * M, axis=0)  # M[j]
+        pivot_row = row / jnp.sum(mask * row[:K])  # M[j] / M[j, j]
+        column = jnp.sum(M[:, :K] * mask[None, :], axis=1)  # M[:, j]
+        # every row i ≠ j loses M[i, j]·pivot_row; row j becomes pivot_row
+        return M - (column - mask)[:, None] * pivot_row[None, :]
+
+    M = jax.lax.fori_loop(0, K, step, jnp.concatenate([A, rhs], axis=1))
+    return M[:, K:]
 
 
 def predict(P_post: Array, scenario: Scenario) -> Array:

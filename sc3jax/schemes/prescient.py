@@ -40,8 +40,8 @@ from sc3jax.schemes.registry import BoundScheme, Scheme, bind, register_family
 Array = jax.Array
 
 #: Defaults, sized on the paper scenario (model §3.9: the gap by restarts).
-PRESCIENT_ITERATIONS = 100
-PRESCIENT_DESCENTS = 4
+PRESCIENT_ITERATIONS = 40
+PRESCIENT_DESCENTS = 16
 PRESCIENT_STARTS = ("greedy", "mpc")
 
 
@@ -59,14 +59,23 @@ class Prescient:
     def __call__(self, params: Any) -> Scheme:
         raise TypeError("prescient: non-causal; it plans per episode (use for_episode)")
 
-    def for_episode(self, params: Any, key: Array, scenario: Scenario) -> Scheme:
-        """The scheme that replays the sequence planned for the episode of `key`."""
-        B_seq = self.plan(params, key, scenario)[0]
+    def for_episode(
+        self, params: Any, key: Array, scenario: Scenario
+    ) -> tuple[Scheme, dict[str, tuple[EnvState, dict[str, Array]]]]:
+        """(the scheme that replays the sequence planned for the episode of `key`, the
+        episodes the start schemes played in it by name: `start_names`)."""
+        B_seq, _, _, runs = self._plan(params, key, scenario)
 
         def replay(cycle_key: Array, state: EnvState, scenario: Scenario) -> Array:
             return B_seq[jnp.minimum(state.t, B_seq.shape[0] - 1)]
 
-        return replay
+        return replay, dict(zip(self.start_names(params), runs, strict=True))
+
+    def start_names(self, params: Any) -> tuple[str, ...]:
+        """Names of the start schemes: the registered `starts`, then the given ones' (a
+        repeated name gets its position appended, e.g. ``drl#3``)."""
+        names = [*self.starts, *(b.name or "start" for b in params or ())]
+        return tuple(n if names.index(n) == i else f"{n}#{i}" for i, n in enumerate(names))
 
     def plan(self, params: Any, key: Array, scenario: Scenario) -> tuple[Array, Array, Array]:
         """(B (horizon, K), its summed expected cost, the summed expected costs of the
@@ -77,6 +86,12 @@ class Prescient:
           key: the episode key (as the evaluator derives it).
           scenario: an unbatched scenario with ``signal_variance="innovation"``.
         """
+        return self._plan(params, key, scenario)[:3]
+
+    def _plan(
+        self, params: Any, key: Array, scenario: Scenario
+    ) -> tuple[Array, Array, Array, list]:
+        """`plan` and the start schemes' episodes (`run_episode` outputs)."""
         s = scenario
         if s.signal_variance != "innovation":
             raise ValueError("prescient: needs signal_variance='innovation' (the expected "
@@ -91,10 +106,11 @@ class Prescient:
             return planning.sequence_cost(B, h2, start.P, start.xhat, s)[0]
 
         schemes = [bind(name).scheme for name in self.starts] + [b.scheme for b in params or ()]
-        played = [run_episode(key, s, scheme)[1]["bandwidth"] for scheme in schemes]
+        runs = [run_episode(key, s, scheme) for scheme in schemes]
+        played = jnp.stack([info["bandwidth"] for _, info in runs])
         corners = jnp.asarray(planning.subset_corners(s.num_sensors), h2.dtype)
         candidates = jnp.concatenate([
-            planning.bandwidth_shares(jnp.stack(played)),
+            planning.bandwidth_shares(played),
             jnp.repeat(corners[:, None, :], s.horizon, axis=1),
         ])  # fmt: skip
         f_candidates = jax.vmap(objective)(candidates)
@@ -104,9 +120,9 @@ class Prescient:
                                        candidates[top], self.iterations)  # fmt: skip
         best = jnp.argmin(planning.nan_last(f))
         f_played = jax.vmap(lambda B: planning.sequence_cost(B, h2, start.P, start.xhat, s)[0])(
-            jnp.stack(played)
+            played
         )  # each start's own sequence, exactly as played
-        return planning.share_bandwidth(W[best], peaks, s.B_max), f[best], f_played
+        return planning.share_bandwidth(W[best], peaks, s.B_max), f[best], f_played, runs
 
 
 def prescient_scheme(

@@ -16,8 +16,10 @@ A scheme with parameters (a trained actor) is a `BoundScheme`: a hashable
 ``factory(params) -> Scheme`` and the parameters, a pytree. The evaluator passes
 the parameters as traced arguments, so every agent of one configuration shares
 one compiled evaluation. A non-causal `BoundScheme` (`prescient`) has a factory with
-``for_episode(params, episode_key, scenario) -> Scheme``: it plans per episode from
-what the episode's key determines (`episode_scheme`).
+``for_episode(params, episode_key, scenario) -> (Scheme, start episodes)``: it plans per
+episode from what the episode's key determines (`episode_scheme`), and returns, by name,
+the episodes (`schemes.episode.run_episode` outputs) of the schemes it started from, which
+are the evaluator's own episodes of those schemes (a sweep reads their rows from them).
 """
 
 from __future__ import annotations
@@ -158,12 +160,23 @@ class BoundScheme:
         return self.factory(self.params)
 
 
-def episode_scheme(bound: BoundScheme, key: Array, scenario: Scenario) -> Scheme:
-    """The scheme `bound` plays in the episode of `key`: its one scheme, or, for a non-causal
-    family (a factory with ``for_episode(params, key, scenario)``, e.g. `prescient`), the
-    sequence it planned for that episode."""
-    for_episode = getattr(bound.factory, "for_episode", None)
-    return bound.scheme if for_episode is None else for_episode(bound.params, key, scenario)
+def is_non_causal(bound: BoundScheme) -> bool:
+    """Whether `bound` plans per episode from the episode's key (e.g. `prescient`)."""
+    return hasattr(bound.factory, "for_episode")
+
+
+def episode_scheme(
+    bound: BoundScheme, key: Array, scenario: Scenario
+) -> tuple[Scheme, dict[str, Any]]:
+    """(the scheme `bound` plays in the episode of `key`, the start episodes by name).
+
+    A causal scheme plays its one scheme and has no starts; a non-causal family (a factory
+    with ``for_episode(params, key, scenario)``, e.g. `prescient`) plays the sequence it
+    planned for that episode, and its starts are the ``(final state, per-cycle info)`` of
+    each scheme it started from in that episode."""
+    if not is_non_causal(bound):
+        return bound.scheme, {}
+    return bound.factory.for_episode(bound.params, key, scenario)
 
 
 def bind(scheme: str | Scheme | BoundScheme, name: str = "") -> BoundScheme:
