@@ -13,11 +13,11 @@ planner_sizing.{csv,json} to DIR (runs/planner_sizing).
 from __future__ import annotations
 
 import argparse
-import csv
 from collections.abc import Sequence
 from typing import Any
 
 from experiments import setup
+from sc3jax.evaluation.sweep import write_csv
 
 NAME = "planner_sizing"
 HORIZONS = (1, 2, 3, 5)
@@ -68,10 +68,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         })  # fmt: skip
         print(_line(rows[-1]), flush=True)
     paths = setup.output_paths(out, NAME)
-    with open(paths["csv"], "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(rows, paths["csv"])
     budget = {"episodes": episodes, "B_max": args.b_max}
     setup.write_json(paths["json"], {**clock.info(args.quick, budget), "rows": rows})
     return {"rows": rows}

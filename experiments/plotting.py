@@ -11,6 +11,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.ticker import ScalarFormatter
 
+from sc3jax.files import atomic_target
+
 LABELS = {
     "drl": "DRL (PPO)",
     "equal": "Equal",
@@ -142,7 +144,8 @@ def finish_axes(
 def save(fig: Figure, path: Path) -> None:
     """Tight layout, then the PNG at 130 dpi."""
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=130)
 
 
 def plot_shares(

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import sc3jax
+from sc3jax.files import write_atomic
 
 #: Most XLA host devices a figure script asks for.
 MAX_DEVICES = 8
@@ -76,9 +77,7 @@ def output_paths(out: Path, name: str) -> dict[str, Path]:
 
 def write_json(path: Path, payload: dict) -> None:
     """Write `payload` as JSON atomically (temporary file, then rename)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1, default=float))
-    tmp.replace(path)
+    write_atomic(path, json.dumps(payload, indent=1, default=float))
 
 
 def load_average() -> list[float] | None:

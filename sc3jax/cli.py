@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -20,6 +21,7 @@ from typing import Any
 from sc3jax import agents
 from sc3jax.configure import configure_cpu
 from sc3jax.evaluation import sweep
+from sc3jax.files import atomic_target, write_atomic
 from sc3jax.loop.scenario import SYSTEMS
 from sc3jax.schemes import scheme_names
 
@@ -42,6 +44,46 @@ def _scenario(args: argparse.Namespace):
     return paper_scenario(scenario_seed=args.scenario_seed, system=args.system, **overrides)
 
 
+def _unusable_dir(out: Path) -> str | None:
+    """Why `out` cannot be an output directory (None if it can: it is made if missing)."""
+    if out.exists() and not out.is_dir():
+        return f"{out} is a file, not a directory"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        return f"cannot create the directory {out} ({err.strerror})"
+    if not os.access(out, os.W_OK | os.X_OK):
+        return f"the directory {out} is not writable"
+    return None
+
+
+def _out_dir(path: str, overwrite: bool, resume: bool = False) -> Path:
+    """The output directory of a run, checked before any work: not a file, creatable and
+    writable, and — unless `overwrite` (or `resume`, for a sweep that resumes its chunks) —
+    empty, so that no earlier run is silently replaced. Raises a ValueError naming it."""
+    out = Path(path)
+    if out.is_dir() and any(out.iterdir()) and not (overwrite or resume):
+        raise ValueError(f"--out {path}: already holds files (an earlier run?); pass "
+                         "--overwrite to replace them, or choose another directory")  # fmt: skip
+    if (reason := _unusable_dir(out)) is not None:
+        raise ValueError(f"--out {path}: {reason}")
+    return out
+
+
+def _out_file(path: str | None, overwrite: bool) -> None:
+    """An output file, checked before any work: its directory exists or can be made and is
+    writable, the path is not a directory, and an existing file needs `overwrite`."""
+    if path is None:
+        return
+    target = Path(path)
+    if target.is_dir():
+        raise ValueError(f"--out {path}: is a directory, expected a file name")
+    if target.exists() and not overwrite:
+        raise ValueError(f"--out {path}: exists; pass --overwrite to replace it")
+    if (reason := _unusable_dir(target.parent)) is not None:
+        raise ValueError(f"--out {path}: {reason}")
+
+
 def _reference(results: list, name: str | None):
     """The result of the `--paired-vs` scheme (None when not asked for or not evaluated)."""
     return next((r for r in results if r.scheme == name), None) if name else None
@@ -58,11 +100,7 @@ def _write_json(path: str, config: dict, scenario, results: list, reference=None
         if reference is not None and r is not reference:
             entries[r.scheme].update(paired_difference(r, reference).to_dict())
     payload = {"config": config, "scenario": scenario.to_dict(), "results": entries}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
-    tmp.replace(path)
+    write_atomic(path, json.dumps(payload, indent=1))
 
 
 def _list(values: list[str] | None) -> list[str]:
@@ -92,6 +130,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     for name in args.schemes:  # fail on unknown names before anything compiles
         get_scheme(name)
     scenario = _scenario(args)
+    _out_file(args.out, args.overwrite)
     key = jax.random.PRNGKey(args.seed)
     results, start = [], time.perf_counter()
     for name in args.schemes:
@@ -128,7 +167,7 @@ def _write_metrics_csv(path: Path, metrics: dict) -> None:
     names = sorted(metrics)
     arrays = {k: np.asarray(v) for k, v in metrics.items()}
     seeds, updates = arrays[names[0]].shape
-    with open(path, "w", newline="") as fh:
+    with atomic_target(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["seed", "update", *names])
         for i in range(seeds):
@@ -157,7 +196,8 @@ def _plot_learning_curve(path: Path, metrics: dict, baselines: list, algo: str) 
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=130)
     plt.close(fig)
 
 
@@ -193,8 +233,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
     config = _agent_config(args)
     scenario = _scenario(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_dir(args.out, args.overwrite)
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)
     start = time.perf_counter()
     states, metrics = agents.train_many(keys, scenario, config)
@@ -303,6 +342,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     config = _agent_config(args) if "drl" in schemes else None
     drl = sweep.drl_runner(config, seeds=args.seeds, episodes=args.episodes,
                            train_seed=args.seed) if config else None  # fmt: skip
+    if args.chunk_size < 1:
+        raise ValueError(f"--chunk-size: must be an integer >= 1, got {args.chunk_size}")
+    _out_dir(args.out, overwrite=False, resume=True)  # a sweep resumes its finished chunks
     start = time.perf_counter()
     rows = sweep.run_sweep(grid, schemes, args.out, seed=args.seed, episodes=args.episodes,
                            chunk_size=args.chunk_size, drl=drl)  # fmt: skip
@@ -315,7 +357,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                           "agent_config": dataclasses.asdict(config) if drl else None,
                           "seeds": args.seeds if drl else None},
                "scenario": grid.scenario(grid.points()[0]).to_dict()}  # fmt: skip
-    (out / "sweep.json").write_text(json.dumps(payload, indent=1))
+    write_atomic(out / "sweep.json", json.dumps(payload, indent=1))
     print(f"{len(rows)} rows in {elapsed:.1f} s -> {out / 'results.csv'}")
     return 0
 
@@ -376,6 +418,11 @@ def _add_list_arg(p: argparse.ArgumentParser, flag: str, default: list[str], hel
                    help=f"{help}; commas or spaces (default: {' '.join(default)})")  # fmt: skip
 
 
+def _add_overwrite_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace what --out already holds (refused otherwise)")  # fmt: skip
+
+
 def _add_paired_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--paired-vs",
@@ -400,6 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=1000, help="default: %(default)s")
     ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: %(default)s)")
     ev.add_argument("--out", metavar="FILE.json", help="write results with config and scenario")
+    _add_overwrite_arg(ev)
     _add_paired_arg(ev)
     ev.set_defaults(func=cmd_evaluate)
 
@@ -415,6 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_paired_arg(tr)
     tr.add_argument("--out", default="runs/train", metavar="DIR", help="default: %(default)s")
+    _add_overwrite_arg(tr)
     _add_agent_args(tr)
     tr.set_defaults(func=cmd_train)
 
@@ -442,11 +491,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Seeds are 64-bit signed integers (jax.random.key's range).
+SEED_RANGE = (-(2**63), 2**63 - 1)
+
+
+def _check_seeds(args: argparse.Namespace) -> None:
+    for dest in ("seed", "eval_seed", "scenario_seed"):
+        value = getattr(args, dest, None)
+        if value is not None and not SEED_RANGE[0] <= value <= SEED_RANGE[1]:
+            flag = "--" + dest.replace("_", "-")
+            raise ValueError(f"{flag}: must be an integer in [-2**63, 2**63 - 1], got {value}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `sc3jax`; returns the exit status (2 for bad input)."""
     configure_cpu()  # before JAX starts its CPU backend; a user's XLA_FLAGS win
     args = build_parser().parse_args(argv)
     try:
+        _check_seeds(args)
         return args.func(args)
     except ValueError as err:  # bad input: a clear message, no traceback
         print(f"sc3jax: error: {err}", file=sys.stderr)

@@ -55,6 +55,49 @@ def test_cli_malformed_scenario_file(tmp_path, capsys):
     assert "JSON" in capsys.readouterr().err
 
 
+def _bad_inputs(tmp_path):
+    """(argv, text the one-line error must contain) for bad paths, files and values."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.csv").write_text("an earlier run\n")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    latin = tmp_path / "latin.json"
+    latin.write_bytes(b'{"B_max": "\xe9"}')
+    listed = tmp_path / "list.json"
+    listed.write_text("[1, 2]")
+    tiny = ["--total-steps", "256", "--num-steps", "128", "--minibatch-size", "64"]
+    return [
+        (["train", *tiny, "--out", str(run)], "--overwrite"),
+        (["train", *tiny, "--out", str(a_file)], "is a file, not a directory"),
+        (["train", *tiny, "--out", str(a_file / "sub")], "cannot create the directory"),
+        (["evaluate", "--out", str(a_file)], "exists; pass --overwrite"),
+        (["evaluate", "--out", str(tmp_path)], "is a directory"),
+        (["evaluate", "--out", str(a_file / "r.json")], "a_file is a file"),
+        (["evaluate", "--scenario", str(tmp_path / "missing.json")], "cannot read"),
+        (["evaluate", "--scenario", str(tmp_path)], "cannot read"),
+        (["evaluate", "--scenario", str(latin)], "not UTF-8"),
+        (["evaluate", "--scenario", str(listed)], "expected a JSON object"),
+        (["evaluate", "--seed", str(2**70)], "--seed: must be an integer in [-2**63"),
+        (["train", "--eval-seed", str(-(2**64)), "--out", str(tmp_path / "t")], "--eval-seed"),
+        (
+            ["sweep", "--grid", "B_max=2e4", "--chunk-size", "0", "--out", str(tmp_path / "s")],
+            "--chunk-size: must be an integer >= 1",
+        ),
+        (["sweep", "--grid", "B_max=2e4", "--out", str(a_file)], "is a file"),
+    ]
+
+
+def test_bad_paths_files_and_values_exit_2_with_one_line(tmp_path, capsys):
+    for argv, text in _bad_inputs(tmp_path):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert text in err and err.count("\n") == 1 and "Traceback" not in err, (argv, err)
+    # the refused train left the earlier run as it was
+    assert (tmp_path / "run" / "metrics.csv").read_text() == "an earlier run\n"
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["metrics.csv"]
+
+
 # --------------------------------------------------------------------------- list options
 
 
@@ -189,3 +232,8 @@ def test_train_writes_checkpoint_metrics_and_evaluation(tmp_path, capsys, algo):
     assert type(config).__name__ == f"{algo.upper()}Config" and float(scenario.B_max) == 40e3
     # header + 2 seeds x 2 records (PPO: 64 / 32 updates; TD3: 100 / 50 logging cycles)
     assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 2 * 2
+    # the same directory again: refused, then replaced with --overwrite (no stray temporaries)
+    assert main(argv) == 2 and "--overwrite" in capsys.readouterr().err
+    assert main([*argv, "--overwrite", "--eval-seed", "1"]) == 0
+    assert json.loads((out / "evaluation.json").read_text())["config"]["eval_seed"] == 1
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name]

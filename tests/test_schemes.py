@@ -103,6 +103,15 @@ def test_feasible_finite_and_batched(name, batch):
     assert np.all(B.sum(axis=1) <= float(s.B_max) * (1 + 1e-4))
 
 
+@pytest.mark.parametrize("name", [n for n in schemes.SCHEMES if n != "prescient"])
+def test_one_sensor_gets_the_whole_budget_in_every_scheme(name):
+    s = _small_scenario(1, 40e3)  # the whole budget carries bits at this gain
+    states = _states(jax.random.PRNGKey(3), s, 8)
+    B = np.asarray(_run(name, states, s), np.float64)
+    assert B.shape == (8, 1) and np.all(np.isfinite(B))
+    np.testing.assert_allclose(B[:, 0], float(s.B_max), rtol=1e-5)
+
+
 # ------------------------------------------------------------------------ communication
 
 

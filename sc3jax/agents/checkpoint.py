@@ -22,6 +22,7 @@ import jax
 from flax import serialization
 
 from sc3jax.agents.registry import get_agent, num_agents, spec_of
+from sc3jax.files import write_atomic
 from sc3jax.loop.scenario import Scenario
 
 FORMAT_VERSION = 2
@@ -31,13 +32,6 @@ STATE_FILE, CONFIG_FILE, SCENARIO_FILE, META_FILE = (
     "scenario.json",
     "meta.json",
 )
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write `data` to a temporary file beside `path`, then rename it into place."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
 
 
 def save(path: str | Path, state: Any, config: Any, scenario: Scenario) -> Path:
@@ -57,12 +51,12 @@ def save(path: str | Path, state: Any, config: Any, scenario: Scenario) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     spec = spec_of(config)
     raw = state.replace(key=jax.random.key_data(state.key))  # typed keys do not serialise
-    _write_atomic(path / STATE_FILE, serialization.to_bytes(jax.device_get(raw)))
+    write_atomic(path / STATE_FILE, serialization.to_bytes(jax.device_get(raw)))
     payload = {"agent": spec.name, "fields": dataclasses.asdict(config)}
-    _write_atomic(path / CONFIG_FILE, json.dumps(payload, indent=1).encode())
-    _write_atomic(path / SCENARIO_FILE, json.dumps(scenario.to_dict(), indent=1).encode())
+    write_atomic(path / CONFIG_FILE, json.dumps(payload, indent=1).encode())
+    write_atomic(path / SCENARIO_FILE, json.dumps(scenario.to_dict(), indent=1).encode())
     meta = {"format_version": FORMAT_VERSION, "batch": num_agents(state)}
-    _write_atomic(path / META_FILE, json.dumps(meta, indent=1).encode())
+    write_atomic(path / META_FILE, json.dumps(meta, indent=1).encode())
     return path
 
 

@@ -117,6 +117,7 @@ def export_actor_npz(state: Any, config: Any, path: str | Path) -> Path:
       The path written.
     """
     from sc3jax import agents  # deferred: `numpy_actor` must load with NumPy alone
+    from sc3jax.files import atomic_target
 
     spec = agents.spec_of(config)
     policy_params = spec.policy_params(state)
@@ -137,10 +138,8 @@ def export_actor_npz(state: Any, config: Any, path: str | Path) -> Path:
             meta["meta/sizes"] = np.array([int(np.size(obs_stats.mean[i])) for i in range(3)])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a bare name
+    with atomic_target(path) as tmp, open(tmp, "wb") as f:  # a file: savez adds no ".npz"
         np.savez(f, **meta, **arrays)
-    tmp.replace(path)  # atomic: a reader never sees a half-written file
     return path
 
 

@@ -37,6 +37,7 @@ from sc3jax.evaluation.evaluate import (
     summarize,
     summarize_with_costs,
 )
+from sc3jax.files import atomic_target, write_atomic
 from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario, stack
 from sc3jax.schemes.prescient import Prescient
 from sc3jax.schemes.registry import FixedScheme, bind, get_scheme, scheme_names
@@ -179,6 +180,8 @@ def run_sweep(
     from the episodes it played while the bound planned (the same keys, the evaluator's own
     episode mechanism), so it is not evaluated twice.
     """
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size: must be an integer >= 1, got {chunk_size!r}")
     for name in schemes:
         if name != "drl":
             get_scheme(name)
@@ -241,9 +244,8 @@ def run_sweep(
             costs[name] = summary["episode_cost"]
         chunk_rows = _in_scheme_order(chunk_rows, schemes)
         _add_paired(chunk_rows, costs, paired_vs)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"fingerprint": fingerprint, "rows": chunk_rows}))
-        tmp.replace(path)  # atomic: a killed run never leaves a half-written chunk
+        # atomic: a killed run never leaves a half-written chunk
+        write_atomic(path, json.dumps({"fingerprint": fingerprint, "rows": chunk_rows}))
         rows += chunk_rows
         done_now += 1
     return rows
@@ -295,7 +297,7 @@ def write_csv(rows: list[dict], path: str | Path) -> None:
     columns: list[str] = []
     for row in rows:
         columns += [k for k in row if k not in columns]
-    with open(path, "w", newline="") as fh:
+    with atomic_target(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)

@@ -152,9 +152,15 @@ class Scenario:
     def from_json(cls, path: str | Path, dtype: Any = None) -> Scenario:
         """Read and validate a scenario file written by `to_json` (or by hand)."""
         try:
-            data = json.loads(Path(path).read_text())
+            data = json.loads(Path(path).read_text(encoding="utf-8"))
         except json.JSONDecodeError as err:
             raise ValueError(f"scenario file {path}: not valid JSON ({err})") from err
+        except UnicodeDecodeError as err:
+            raise ValueError(f"scenario file {path}: not UTF-8 text ({err.reason})") from err
+        except OSError as err:
+            raise ValueError(f"scenario file {path}: cannot read it ({err.strerror})") from err
+        if not isinstance(data, dict):
+            raise ValueError(f"scenario file {path}: expected a JSON object of scenario fields")
         return cls.from_dict(data, dtype=dtype)
 
 

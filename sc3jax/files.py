@@ -1,0 +1,35 @@
+"""Atomic file writes: a file is written to a temporary name beside its target and renamed
+into place, so a killed process leaves either the complete old file, the complete new one,
+or none — never a half-written one (the rename is atomic on POSIX file systems)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+
+def temporary_beside(path: Path) -> Path:
+    """A temporary name in the directory of `path`, keeping its suffix (so that writers
+    that infer a format from it, e.g. matplotlib, still do)."""
+    return path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+
+
+@contextlib.contextmanager
+def atomic_target(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path to write; on success it is renamed to `path`, on an error it
+    is removed and `path` is left as it was."""
+    path = Path(path)
+    tmp = temporary_beside(path)
+    try:
+        yield tmp
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_atomic(path: str | Path, data: bytes | str) -> None:
+    """Write `data` (text as UTF-8) to `path` atomically."""
+    with atomic_target(path) as tmp:
+        tmp.write_bytes(data.encode() if isinstance(data, str) else data)
