@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import sc3jax
-from sc3jax.files import write_atomic
+from sc3jax.files import versions, write_atomic
 
 #: Most XLA host devices a figure script asks for.
 MAX_DEVICES = 8
@@ -109,11 +109,11 @@ class RunClock:
 
     def info(self, quick: bool, budget: dict[str, Any]) -> dict[str, Any]:
         """What a figure's JSON records about the run: mode, budget, wall time, devices,
-        XLA flags and the load average at the start and the end."""
+        XLA flags, package versions and the load average at the start and the end."""
         import jax
 
         return {"quick": bool(quick), "budget": budget, "wall_seconds": self.seconds(),
                 "devices": [str(d) for d in jax.devices()],
-                "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                "xla_flags": os.environ.get("XLA_FLAGS", ""), "versions": versions(),
                 "load_average_start": self.load_start,
                 "load_average_end": load_average()}  # fmt: skip

@@ -21,7 +21,7 @@ from typing import Any
 from sc3jax import agents
 from sc3jax.configure import configure_cpu
 from sc3jax.evaluation import sweep
-from sc3jax.files import atomic_target, write_atomic
+from sc3jax.files import atomic_target, versions, write_atomic
 from sc3jax.loop.scenario import SYSTEMS
 from sc3jax.schemes import scheme_names
 
@@ -99,7 +99,8 @@ def _write_json(path: str, config: dict, scenario, results: list, reference=None
         entries[r.scheme] = r.to_dict()
         if reference is not None and r is not reference:
             entries[r.scheme].update(paired_difference(r, reference).to_dict())
-    payload = {"config": config, "scenario": scenario.to_dict(), "results": entries}
+    payload = {"config": config, "scenario": scenario.to_dict(), "results": entries,
+               "versions": versions()}  # fmt: skip
     write_atomic(path, json.dumps(payload, indent=1))
 
 
@@ -356,7 +357,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                           "chunk_size": args.chunk_size, "agent": args.algo if drl else None,
                           "agent_config": dataclasses.asdict(config) if drl else None,
                           "seeds": args.seeds if drl else None},
-               "scenario": grid.scenario(grid.points()[0]).to_dict()}  # fmt: skip
+               "scenario": grid.scenario(grid.points()[0]).to_dict(),
+               "versions": versions()}  # fmt: skip
     write_atomic(out / "sweep.json", json.dumps(payload, indent=1))
     print(f"{len(rows)} rows in {elapsed:.1f} s -> {out / 'results.csv'}")
     return 0

@@ -1,4 +1,6 @@
-"""Atomic file writes: a file is written to a temporary name beside its target and renamed
+"""Atomic file writes and the versions that results record.
+
+A file is written to a temporary name beside its target and renamed
 into place, so a killed process leaves either the complete old file, the complete new one,
 or none — never a half-written one (the rename is atomic on POSIX file systems)."""
 
@@ -7,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Iterator
+from importlib import metadata
 from pathlib import Path
 
 
@@ -33,3 +36,18 @@ def write_atomic(path: str | Path, data: bytes | str) -> None:
     """Write `data` (text as UTF-8) to `path` atomically."""
     with atomic_target(path) as tmp:
         tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+
+
+#: Distributions whose versions every written result and checkpoint records.
+RECORDED_PACKAGES = ("sc3jax", "jax", "jaxlib", "flax", "optax", "numpy")
+
+
+def versions() -> dict[str, str]:
+    """Installed versions of `RECORDED_PACKAGES` ("unknown" where one is not installed)."""
+    found = {}
+    for name in RECORDED_PACKAGES:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            found[name] = "unknown"
+    return found

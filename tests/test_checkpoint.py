@@ -3,6 +3,7 @@ state and the same actions, for one agent and a seed batch; format 1 (PPO) still
 
 import dataclasses
 import functools
+import hashlib
 import json
 
 import jax
@@ -75,7 +76,8 @@ def test_round_trip(tmp_path, scenario, obs, algo):
     state = _perturbed(agents.get_agent(algo).init_state(jax.random.key(1), scenario, config), 1)
     path = checkpoint.save(tmp_path / algo, state, config, scenario)
     meta = json.loads((path / "meta.json").read_text())
-    assert meta == {"format_version": checkpoint.FORMAT_VERSION, "batch": 0}
+    assert (meta["format_version"], meta["batch"]) == (checkpoint.FORMAT_VERSION, 0)
+    assert sorted(meta["sha256"]) == ["config.json", "scenario.json", "state.msgpack"]
     stored = json.loads((path / "config.json").read_text())
     assert stored == {"agent": algo, "fields": dataclasses.asdict(config)}
     loaded, loaded_config, loaded_scenario = checkpoint.load(path)
@@ -133,4 +135,47 @@ def test_bad_checkpoints(tmp_path, scenario):
     (path / "meta.json").unlink()
     with pytest.raises(ValueError, match="missing meta.json"):
         checkpoint.load(path)
-    assert not list(path.glob("*.tmp"))  # written atomically, nothing left over
+    assert not [p for p in path.iterdir() if ".tmp" in p.name]  # atomic: nothing left over
+
+
+def test_corrupted_or_mismatched_checkpoints_are_refused_naming_the_file(tmp_path, scenario):
+    config = CONFIGS["ppo"]
+    state = agents.get_agent("ppo").init_state(jax.random.key(5), scenario, config)
+    path = checkpoint.save(tmp_path / "c", state, config, scenario)
+    meta = json.loads((path / "meta.json").read_text())
+    assert meta["format_version"] == 3 and meta["versions"]["jax"] == jax.__version__
+    # one flipped byte in the parameters
+    data = bytearray((path / "state.msgpack").read_bytes())
+    data[len(data) // 2] ^= 0x01
+    (path / "state.msgpack").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"state.msgpack: its contents do not match"):
+        checkpoint.load(path)
+    # a config edited to another network (its hash updated too): the shapes give it away
+    path = checkpoint.save(tmp_path / "d", state, config, scenario)
+    stored = json.loads((path / "config.json").read_text())
+    stored["fields"]["hidden"] = 16
+    text = json.dumps(stored).encode()
+    (path / "config.json").write_bytes(text)
+    meta = json.loads((path / "meta.json").read_text())
+    meta["sha256"]["config.json"] = hashlib.sha256(text).hexdigest()
+    (path / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"state.msgpack: .* has shape .* config.json gives"):
+        checkpoint.load(path)
+    # an unknown field, truncated state bytes (without a recorded hash), other versions
+    stored["fields"]["bogus"] = 1
+    (path / "config.json").write_text(json.dumps(stored))
+    del meta["sha256"]
+    (path / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"config.json: not an agent config"):
+        checkpoint.load(path)
+    path = checkpoint.save(tmp_path / "e", state, config, scenario)
+    meta = json.loads((path / "meta.json").read_text())
+    (path / "state.msgpack").write_bytes((path / "state.msgpack").read_bytes()[:100])
+    (path / "meta.json").write_text(json.dumps({**meta, "sha256": {}}))
+    with pytest.raises(ValueError, match=r"state.msgpack: unreadable"):
+        checkpoint.load(path)
+    path = checkpoint.save(tmp_path / "f", state, config, scenario)
+    meta = json.loads((path / "meta.json").read_text())
+    (path / "meta.json").write_text(json.dumps({**meta, "versions": {"jax": "0.0.1"}}))
+    with pytest.warns(UserWarning, match=r"written by other versions \{'jax': '0.0.1'\}"):
+        checkpoint.load(path)

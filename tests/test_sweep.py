@@ -73,6 +73,21 @@ def test_resume_after_interruption(tmp_path):
     assert other != resumed
 
 
+def test_a_corrupted_chunk_is_recomputed_with_a_warning(tmp_path):
+    kw = dict(episodes=EPISODES, chunk_size=CHUNK, progress=False)
+    rows = run_sweep(GRID, ["equal"], tmp_path, **kw)
+    chunk = tmp_path / "chunks" / "chunk_0000.json"
+    saved = json.loads(chunk.read_text())
+    assert saved["versions"]["jax"] == jax.__version__ and len(saved["sha256"]) == 64
+    edited = {**saved, "rows": [{**saved["rows"][0], "cost_mean": 0.0}, *saved["rows"][1:]]}
+    for bad in (json.dumps(edited), "[1, 2]", '{"rows": 3', json.dumps({**saved, "versions": {}})):
+        chunk.write_text(bad)
+        with pytest.warns(UserWarning, match=r"sweep chunk .*chunk_0000.json: .*recomputing it"):
+            again = run_sweep(GRID, ["equal"], tmp_path, **kw)
+        assert again == rows  # recomputed, never used
+    assert json.loads(chunk.read_text()) == saved
+
+
 @pytest.mark.slow  # two fresh interpreters, each compiling the sweep
 def test_four_fake_devices_equal_one(tmp_path):
     script = textwrap.dedent(f"""

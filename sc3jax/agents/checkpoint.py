@@ -5,16 +5,22 @@ A checkpoint is a directory holding
     state.msgpack   the train state (flax.serialization, msgpack),
     config.json     {"agent": name, "fields": the config's fields},
     scenario.json   the scenario file (same keys as `Scenario.to_json`),
-    meta.json       format version and the seed-batch size (0 = one agent).
-Loading rebuilds a template state from the agent's `init_state`, config and scenario
-and fills it, so a loaded policy acts bit-identically to the saved one. Format 1
-(PPO only, config.json holding the fields directly) still loads.
+    meta.json       format version, the seed-batch size (0 = one agent), the SHA-256 of
+                    each other file and the versions that wrote them.
+Loading checks every file against its hash, rebuilds a template state from the agent's
+`init_state`, config and scenario, fills it and checks every array's shape against the
+template (a config that no longer matches the saved parameters is refused), so a loaded
+policy acts bit-identically to the saved one; a checkpoint written by other package
+versions loads with a warning. Formats 1 (PPO only, config.json holding the fields
+directly) and 2 (no hashes) still load.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +28,10 @@ import jax
 from flax import serialization
 
 from sc3jax.agents.registry import get_agent, num_agents, spec_of
-from sc3jax.files import write_atomic
+from sc3jax.files import versions, write_atomic
 from sc3jax.loop.scenario import Scenario
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 STATE_FILE, CONFIG_FILE, SCENARIO_FILE, META_FILE = (
     "state.msgpack",
     "config.json",
@@ -51,13 +57,47 @@ def save(path: str | Path, state: Any, config: Any, scenario: Scenario) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     spec = spec_of(config)
     raw = state.replace(key=jax.random.key_data(state.key))  # typed keys do not serialise
-    write_atomic(path / STATE_FILE, serialization.to_bytes(jax.device_get(raw)))
     payload = {"agent": spec.name, "fields": dataclasses.asdict(config)}
-    write_atomic(path / CONFIG_FILE, json.dumps(payload, indent=1).encode())
-    write_atomic(path / SCENARIO_FILE, json.dumps(scenario.to_dict(), indent=1).encode())
-    meta = {"format_version": FORMAT_VERSION, "batch": num_agents(state)}
-    write_atomic(path / META_FILE, json.dumps(meta, indent=1).encode())
+    contents = {
+        STATE_FILE: serialization.to_bytes(jax.device_get(raw)),
+        CONFIG_FILE: json.dumps(payload, indent=1).encode(),
+        SCENARIO_FILE: json.dumps(scenario.to_dict(), indent=1).encode(),
+    }
+    for name, data in contents.items():
+        write_atomic(path / name, data)
+    meta = {"format_version": FORMAT_VERSION, "batch": num_agents(state),
+            "sha256": {name: _sha256(data) for name, data in contents.items()},
+            "versions": versions()}  # fmt: skip
+    write_atomic(path / META_FILE, json.dumps(meta, indent=1).encode())  # last: marks complete
     return path
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _check_hashes(path: Path, meta: dict) -> None:
+    """Every file against the hash meta.json records (format 3); refuses naming the file."""
+    for name, digest in meta.get("sha256", {}).items():
+        if _sha256((path / name).read_bytes()) != digest:
+            raise ValueError(f"checkpoint file {path / name}: its contents do not match the "
+                             "SHA-256 in meta.json (changed or corrupted)")  # fmt: skip
+    written_by = meta.get("versions")
+    if written_by is not None and written_by != versions():
+        changed = {k: v for k, v in written_by.items() if versions().get(k) != v}
+        warnings.warn(f"checkpoint {path}: written by other versions {changed}", stacklevel=3)
+
+
+def _check_shapes(path: Path, template: Any, state: Any) -> None:
+    """The loaded arrays have the template's shapes (the config's network and batch)."""
+    want = jax.tree_util.tree_flatten_with_path(template)[0]
+    got = jax.tree.leaves(state)
+    for (where, expected), loaded in zip(want, got, strict=True):
+        if tuple(jax.numpy.shape(loaded)) != tuple(jax.numpy.shape(expected)):
+            raise ValueError(
+                f"checkpoint file {path / STATE_FILE}: {jax.tree_util.keystr(where)} has shape "
+                f"{jax.numpy.shape(loaded)}, but config.json gives {jax.numpy.shape(expected)}"
+            )
 
 
 def _read_json(path: Path) -> Any:
@@ -79,13 +119,18 @@ def load(path: str | Path) -> tuple[Any, Any, Scenario]:
             raise ValueError(f"checkpoint {path}: missing {name}")
     meta = _read_json(path / META_FILE)
     version = meta.get("format_version") if isinstance(meta, dict) else None
-    if version not in (1, FORMAT_VERSION):
+    if version not in (1, 2, FORMAT_VERSION):
         raise ValueError(f"checkpoint {path}: format_version {version!r}, "
                          f"expected {FORMAT_VERSION}")  # fmt: skip
+    _check_hashes(path, meta)
     stored = _read_json(path / CONFIG_FILE)
-    agent, fields = ("ppo", stored) if version == 1 else (stored["agent"], stored["fields"])
-    spec = get_agent(agent)
-    config = spec.config_type(**fields)
+    try:
+        agent, fields = ("ppo", stored) if version == 1 else (stored["agent"], stored["fields"])
+        spec = get_agent(agent)
+        config = spec.config_type(**fields)
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"checkpoint file {path / CONFIG_FILE}: not an agent config "
+                         f"({err!r})") from err  # fmt: skip
     scenario = Scenario.from_json(path / SCENARIO_FILE)
     key = jax.random.PRNGKey(0)
     if meta["batch"]:
@@ -94,5 +139,9 @@ def load(path: str | Path) -> tuple[Any, Any, Scenario]:
     else:
         template = spec.init_state(key, scenario, config)
     template = template.replace(key=jax.random.key_data(template.key))
-    state = serialization.from_bytes(template, (path / STATE_FILE).read_bytes())
+    try:
+        state = serialization.from_bytes(template, (path / STATE_FILE).read_bytes())
+    except Exception as err:  # msgpack and flax raise many types for malformed bytes
+        raise ValueError(f"checkpoint file {path / STATE_FILE}: unreadable ({err!r})") from err
+    _check_shapes(path, template, state)
     return state.replace(key=jax.random.wrap_key_data(state.key)), config, scenario

@@ -18,6 +18,7 @@ import hashlib
 import itertools
 import json
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,7 @@ from sc3jax.evaluation.evaluate import (
     summarize,
     summarize_with_costs,
 )
-from sc3jax.files import atomic_target, write_atomic
+from sc3jax.files import atomic_target, versions, write_atomic
 from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario, stack
 from sc3jax.schemes.prescient import Prescient
 from sc3jax.schemes.registry import FixedScheme, bind, get_scheme, scheme_names
@@ -213,11 +214,10 @@ def run_sweep(
     done_now = 0
     for c in iterator:
         path = chunk_dir / f"chunk_{c:04d}.json"
-        if path.exists():
-            saved = json.loads(path.read_text())
-            if saved.get("fingerprint") == fingerprint:
-                rows += saved["rows"]
-                continue
+        saved = read_chunk(path, fingerprint)
+        if saved is not None:
+            rows += saved
+            continue
         if stop_after_chunks is not None and done_now >= stop_after_chunks:
             break
         chunk_points = points[c * chunk_size : (c + 1) * chunk_size]
@@ -244,10 +244,45 @@ def run_sweep(
             costs[name] = summary["episode_cost"]
         chunk_rows = _in_scheme_order(chunk_rows, schemes)
         _add_paired(chunk_rows, costs, paired_vs)
-        # atomic: a killed run never leaves a half-written chunk
-        write_atomic(path, json.dumps({"fingerprint": fingerprint, "rows": chunk_rows}))
+        write_chunk(path, fingerprint, chunk_rows)
         rows += chunk_rows
         done_now += 1
+    return rows
+
+
+def _rows_hash(rows: list[dict]) -> str:
+    return hashlib.sha256(json.dumps(rows, sort_keys=True).encode()).hexdigest()
+
+
+def write_chunk(path: Path, fingerprint: str, rows: list[dict]) -> None:
+    """A finished chunk, atomically (a killed run never leaves a half-written one), with the
+    settings' fingerprint, a SHA-256 of its rows and the versions that computed them."""
+    payload = {"fingerprint": fingerprint, "rows": rows, "sha256": _rows_hash(rows),
+               "versions": versions()}  # fmt: skip
+    write_atomic(path, json.dumps(payload))
+
+
+def read_chunk(path: Path, fingerprint: str) -> list[dict] | None:
+    """The rows of a finished chunk, or None to recompute it: missing, of other settings, or
+    not trustworthy (unreadable, malformed, rows that do not match their hash, written by
+    other versions); the last with a warning naming the file."""
+    if not path.exists():
+        return None
+    try:
+        saved = json.loads(path.read_text(encoding="utf-8"))
+        rows = saved["rows"]
+        ok = saved["sha256"] == _rows_hash(rows)
+        same_versions = saved["versions"] == versions()
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        warnings.warn(f"sweep chunk {path}: unreadable or malformed ({err!r}); recomputing it",
+                      stacklevel=2)  # fmt: skip
+        return None
+    if saved.get("fingerprint") != fingerprint:
+        return None  # another sweep's settings: recomputed in place
+    if not ok or not same_versions:
+        why = "its rows do not match their hash" if not ok else "written by other versions"
+        warnings.warn(f"sweep chunk {path}: {why}; recomputing it", stacklevel=2)
+        return None
     return rows
 
 
