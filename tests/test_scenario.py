@@ -68,11 +68,28 @@ ASYM = scenario.V1 + np.triu(np.ones((4, 4)), 1) * 0.3
         ("horizon", "40"),
         ("horizon", True),
         ("unstable_steps", 0),
+        # booleans and numeric strings are not numbers
+        ("B_max", True),
+        ("B_max", "50000"),
+        ("g", [1e-12, "1e-12", 1e-12, 1e-12]),
+        ("p", np.array([True, True, True, True])),
+        ("Phi", np.full((4, 4), "0.5")),
+        # values the float32 computation cannot hold
+        ("B_max", 1e-300),
+        ("N0", 1e-60),
+        ("cost_threshold", 1e39),
+        ("g", [1e-12, 1e-12, 1e-50, 1e-12]),
+        ("horizon", 10**12),
     ],
 )
 def test_invalid_field_raises_naming_it(field, value):
     with pytest.raises(ValueError, match=rf"^{field}\b"):
         paper_scenario(**{field: value})
+
+
+def test_representable_in_float64_is_accepted_there(x64):
+    s = paper_scenario(N0=1e-60, dtype=jnp.float64)
+    assert float(s.N0) == 1e-60
 
 
 def test_non_stabilisable_raises():

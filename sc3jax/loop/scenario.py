@@ -22,6 +22,9 @@ from flax import struct
 from sc3jax.loop import channel, control
 
 SIGNAL_VARIANCE_MODES = ("innovation", "second_moment")
+#: Longest episode a scenario may ask for (cycles): per-cycle arrays of every evaluated
+#: episode are held in memory, so a larger horizon is refused up front.
+MAX_HORIZON = 100_000
 
 #: Keys of the scenario file (SI units, arrays as nested lists), model §1.
 JSON_KEYS = (
@@ -164,7 +167,23 @@ class Scenario:
         return cls.from_dict(data, dtype=dtype)
 
 
+def _not_a_number(value: Any) -> Any:
+    """The first boolean or string inside `value` (nested lists/arrays), else None: JSON
+    ``true`` or ``"50000"`` must not pass as numbers."""
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        return value
+    if isinstance(value, (list, tuple)):
+        return next((bad for v in value if (bad := _not_a_number(v)) is not None), None)
+    kind = getattr(getattr(value, "dtype", None), "kind", "f")
+    if kind == "O":
+        return _not_a_number(np.asarray(value).tolist())
+    return value if kind in "bUS" else None
+
+
 def _as_array(name: str, value: Any, ndim: int) -> np.ndarray:
+    bad = _not_a_number(value)
+    if bad is not None:
+        raise ValueError(f"{name}: expected numbers, got {bad!r} ({type(bad).__name__})")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -245,10 +264,11 @@ def validate(**f: Any) -> dict[str, Any]:
         raise ValueError(f"rho: must lie in (0, 1], got {out['rho']}")
     if not 0 < out["eps"] < 1:
         raise ValueError(f"eps: must lie in (0, 1), got {out['eps']}")
-    for name, low in (("horizon", 1), ("unstable_steps", 1)):
+    for name, high in (("horizon", MAX_HORIZON), ("unstable_steps", MAX_HORIZON)):
         value = f[name]
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+        if (isinstance(value, bool) or not isinstance(value, (int, np.integer))
+                or not 1 <= value <= high):  # fmt: skip
+            raise ValueError(f"{name}: must be an integer in [1, {high}], got {value!r}")
         out[name] = int(value)
     if f["signal_variance"] not in SIGNAL_VARIANCE_MODES:
         raise ValueError(
@@ -256,6 +276,18 @@ def validate(**f: Any) -> dict[str, Any]:
         )
     out["signal_variance"] = f["signal_variance"]
     return out
+
+
+def _check_representable(name: str, value: np.ndarray, dtype: Any) -> None:
+    """Refuse a value that the compute dtype cannot hold: a nonzero magnitude below the
+    smallest normal number (it would flush to 0, e.g. B_max = 1e-300 in float32) or above
+    the largest (inf)."""
+    info = jnp.finfo(dtype)
+    magnitude = np.abs(value)
+    bad = magnitude[(magnitude > 0) & ((magnitude < info.tiny) | (magnitude > info.max))]
+    if bad.size:
+        raise ValueError(f"{name}: {bad.flat[0]:.3g} is not representable in {np.dtype(dtype)} "
+                         f"(nonzero magnitudes must lie in [{info.tiny:.3g}, {info.max:.3g}])")
 
 
 def make_scenario(dtype: Any = None, **fields: Any) -> Scenario:
@@ -288,6 +320,8 @@ def make_scenario(dtype: Any = None, **fields: Any) -> Scenario:
         raise ValueError(f"scenario: unknown fields {unknown}; allowed are {JSON_KEYS}")
     checked = validate(**fields)
     dtype = dtype or jnp.zeros(()).dtype
+    for name in _ARRAY_KEYS:
+        _check_representable(name, checked[name], dtype)
     arrays = {k: jnp.asarray(checked[k], dtype=dtype) for k in _ARRAY_KEYS}
     G, S, M = _lqr(arrays["Phi"], arrays["Gamma"], arrays["Q"], arrays["R"])
     return Scenario(**arrays, G=G, S=S, M=M, **{k: checked[k] for k in _STATIC_KEYS})
