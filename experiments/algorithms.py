@@ -103,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             results.append(r)
             rows.append({"algorithm": algo, "seed": seed, "env_steps": "eval",
                          "cost": r.cost_mean, "expected_cost": r.expected_cost,
-                         "episode_return": float("nan"), "cost_ci95": r.cost_ci95,
+                         "episode_return": None, "cost_ci95": r.cost_ci95,
                          "diverged": r.diverged})  # fmt: skip
     print(format_table(results, f"Final agents at B_max = {B_MAX / 1e3:g} kHz "
                                 f"({b['episodes']} episodes, common key)"))  # fmt: skip

@@ -51,7 +51,7 @@ def curve_rows(metrics: dict[str, np.ndarray]) -> list[dict[str, Any]]:
         for name in METRICS:
             vals = [float(v) for v in np.asarray(metrics[name])[:, u]]
             finite = [v for v in vals if math.isfinite(v)]
-            row[f"{name}_mean"] = float(np.mean(finite)) if finite else float("nan")
+            row[f"{name}_mean"] = float(np.mean(finite)) if finite else None
             row[f"{name}_ci95"] = tables.t_ci95(finite)
             for i, v in enumerate(vals):
                 row[f"{name}_seed{i}"] = v

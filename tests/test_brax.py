@@ -53,6 +53,20 @@ def test_interface(benv, scenario):
         SC3BraxEnv(scenario, reward="bogus")
 
 
+def test_bad_actions(benv, scenario):
+    K = scenario.num_sensors
+    s = jax.jit(benv.reset)(jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=rf"action must have shape \({K},\) per environment"):
+        benv.step(s, jnp.zeros(K + 1))
+    step = jax.jit(benv.step)
+    clean = step(s, jnp.zeros(K))
+    dirty = step(s, jnp.zeros(K).at[1].set(jnp.nan).at[2].set(jnp.inf))
+    assert float(clean.metrics["nonfinite_action"]) == 0.0
+    assert float(dirty.metrics["nonfinite_action"]) == 1.0  # reported, and acted as 0
+    np.testing.assert_array_equal(dirty.obs, clean.obs)
+    assert np.isfinite(float(dirty.reward))
+
+
 def test_expected_reward(scenario):
     """ "expected" is −scale·(tr(SV) + tr(M P_t)), as for every sc3jax trainer (the metric
     expected_cost is tr(M P_t) alone)."""

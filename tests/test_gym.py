@@ -67,3 +67,20 @@ def test_constructor_seed_and_render_mode(scenario):
         SC3GymEnv(scenario, render_mode="human")
     with pytest.raises(RuntimeError, match="reset"):
         SC3GymEnv(scenario).step(np.zeros(scenario.num_sensors, np.float32))
+
+
+@pytest.mark.parametrize(
+    "action, message",
+    [
+        (np.zeros(3), r"must have shape \(4,\), got \(3,\)"),
+        (np.zeros((2, 2)), r"must have shape \(4,\), got \(2, 2\)"),
+        (np.array([0.0, np.nan, 0.0, 0.0]), "must be finite"),
+        (np.array([0.0, np.inf, 0.0, 0.0]), "must be finite"),
+        ("four", "must be numeric"),
+    ],
+)
+def test_bad_actions_are_refused(scenario, action, message):
+    env = SC3GymEnv(scenario)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=rf"SC3GymEnv.step: action {message}"):
+        env.step(action)

@@ -203,3 +203,16 @@ def test_drl_runner_takes_any_agent(tmp_path):
     assert all(np.isfinite(r["cost_mean"]) for r in rows)
     pooled = [r for r in rows if r["scheme"] == "td3"]
     assert [r["seeds"] for r in pooled] == [2, 2]
+
+
+def test_csv_has_no_nan_tokens_and_names_nonfinite_fields(tmp_path):
+    rows = [{"scheme": "a", "cost_mean": 1.5, "episode_return": None},
+            {"scheme": "b", "cost_mean": float("nan"), "diff_mean": float("inf")}]  # fmt: skip
+    write_csv(rows, tmp_path / "r.csv")
+    text = (tmp_path / "r.csv").read_text()
+    assert "nan" not in text.lower() and "inf" not in text.lower()
+    assert text.splitlines() == [
+        "scheme,cost_mean,episode_return,diff_mean,nonfinite_fields",
+        "a,1.5,,,",
+        "b,,,,cost_mean diff_mean",
+    ]

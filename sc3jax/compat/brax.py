@@ -24,7 +24,10 @@ State (``brax.envs.base.State``):
   ``EpisodeWrapper`` (every brax trainer adds it: pass ``episode_length=env.episode_length``,
   i.e. ``scenario.horizon``), which then sets ``info["truncation"]`` so that PPO can
   bootstrap; EnvState.t keeps counting past the horizon if a longer episode is asked for.
-- ``metrics``: cost, state_cost, input_cost, expected_cost, throughput (Σ_k D_k) of the cycle;
+- ``metrics``: cost, state_cost, input_cost, expected_cost, throughput (Σ_k D_k) of the cycle,
+  and nonfinite_action (1.0 when the action had a non-finite entry: those entries act as 0,
+  since a compiled step cannot refuse a value without a host sync; a wrong shape is
+  refused when traced);
 - ``info``: ``rng`` (the key of the next cycle) and ``first_pipeline_state`` / ``first_obs``
   (see below).
 
@@ -64,7 +67,7 @@ from sc3jax.loop.wrappers import step as allocation_step
 from sc3jax.schemes.registry import Scheme
 
 Array = jax.Array
-METRICS = ("cost", "state_cost", "input_cost", "expected_cost", "throughput")
+METRICS = ("cost", "state_cost", "input_cost", "expected_cost", "throughput", "nonfinite_action")
 _F32_MAX = float(jnp.finfo(jnp.float32).max)
 
 
@@ -164,8 +167,17 @@ class SC3BraxEnv(Env):
         )
 
     def step(self, state: State, action: Array) -> State:
+        """One cycle. A wrongly shaped action is refused when traced (a ValueError); a
+        non-finite action cannot be refused without a host sync inside the compiled
+        program, so its non-finite entries act as 0 and the `nonfinite_action` metric
+        reports the cycle (1.0)."""
+        if jnp.shape(action) != (self.action_size,):
+            raise ValueError(f"SC3BraxEnv.step: action must have shape ({self.action_size},) "
+                             f"per environment, got {jnp.shape(action)}")  # fmt: skip
         k_step, k_fresh, k_next = jax.random.split(state.info["rng"], 3)
-        es_in, action = state.pipeline_state, action
+        finite = jnp.isfinite(action)
+        action = jnp.where(finite, action, 0.0)
+        es_in = state.pipeline_state
         if self.safe_grad:
             es_in, action = grad_guard((es_in, action))
         es, obs, reward, _, info = allocation_step(k_step, es_in, action, self.scenario)
@@ -181,6 +193,7 @@ class SC3BraxEnv(Env):
             "input_cost": info["input_cost"],
             "expected_cost": info["expected_cost"],
             "throughput": jnp.sum(info["throughput"]),
+            "nonfinite_action": jnp.any(~finite).astype(jnp.float32),
         }
         new_info = {
             **state.info,

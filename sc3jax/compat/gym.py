@@ -144,12 +144,24 @@ class SC3GymEnv(gym.Env):
         self._key, self._state, obs = _reset(key, self.scenario)
         return self._obs(obs), {}
 
+    def _checked_action(self, action: Any) -> np.ndarray:
+        """The action as float64 of the action space's shape; a ValueError for another
+        shape (no silent reshape), a non-numeric or a non-finite action."""
+        try:
+            arr = np.asarray(action, np.float64)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"SC3GymEnv.step: action must be numeric, got {action!r}") from err
+        shape = self.action_space.shape
+        if arr.shape != shape:
+            raise ValueError(f"SC3GymEnv.step: action must have shape {shape}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"SC3GymEnv.step: action must be finite, got {arr.tolist()}")
+        return arr
+
     def step(self, action: Any):
         if self._state is None:
             raise RuntimeError("SC3GymEnv: call reset() before step()")
-        a = jnp.asarray(
-            np.asarray(action, np.float64).reshape(self.action_space.shape), self._dtype
-        )
+        a = jnp.asarray(self._checked_action(action), self._dtype)
         self._key, self._state, obs, reward, info = _step(self._key, self._state, a, self.scenario)
         info = jax.device_get(info)
         out = {k: np.asarray(info[k]) for k in INFO_KEYS}

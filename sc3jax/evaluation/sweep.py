@@ -326,16 +326,30 @@ def _is_prescient(name: str) -> bool:
 
 
 def write_csv(rows: list[dict], path: str | Path) -> None:
-    """Rows as CSV (columns: grid axes, scheme, seeds, metrics, per-sensor shares)."""
+    """Rows as CSV (columns: grid axes, scheme, seeds, metrics, per-sensor shares), written
+    atomically. No `nan`/`inf` tokens: a field that does not apply (None, or absent in a
+    row) is empty, and a non-finite number is written empty too and named in the row's
+    `nonfinite_fields` column (a numerical failure, reported as such)."""
     import csv
 
+    rows = [_csv_row(row) for row in rows]
     columns: list[str] = []
     for row in rows:
         columns += [k for k in row if k not in columns]
+    if "nonfinite_fields" in columns:  # last, after every metric
+        columns = [c for c in columns if c != "nonfinite_fields"] + ["nonfinite_fields"]
     with atomic_target(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
+
+
+def _csv_row(row: dict) -> dict:
+    bad = [k for k, v in row.items() if isinstance(v, float) and not math.isfinite(v)]
+    out = {k: ("" if v is None or k in bad else v) for k, v in row.items()}
+    if bad:
+        out["nonfinite_fields"] = " ".join(bad)
+    return out
 
 
 def _pool_seeds(metrics: dict[str, Array], points: int, seeds: int) -> dict[str, Array]:

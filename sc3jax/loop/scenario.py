@@ -286,8 +286,10 @@ def _check_representable(name: str, value: np.ndarray, dtype: Any) -> None:
     magnitude = np.abs(value)
     bad = magnitude[(magnitude > 0) & ((magnitude < info.tiny) | (magnitude > info.max))]
     if bad.size:
-        raise ValueError(f"{name}: {bad.flat[0]:.3g} is not representable in {np.dtype(dtype)} "
-                         f"(nonzero magnitudes must lie in [{info.tiny:.3g}, {info.max:.3g}])")
+        raise ValueError(
+            f"{name}: {bad.flat[0]:.3g} is not representable in {np.dtype(dtype)} "
+            f"(nonzero magnitudes must lie in [{info.tiny:.3g}, {info.max:.3g}])"
+        )
 
 
 def make_scenario(dtype: Any = None, **fields: Any) -> Scenario:
