@@ -125,12 +125,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     import jax
 
     from sc3jax.evaluation import evaluate, format_table
+    from sc3jax.evaluation.evaluate import check_episodes
     from sc3jax.schemes import get_scheme
 
     args.schemes = _scheme_list(args.schemes)
     for name in args.schemes:  # fail on unknown names before anything compiles
         get_scheme(name)
     scenario = _scenario(args)
+    check_episodes(args.episodes, scenario)
     _out_file(args.out, args.overwrite)
     key = jax.random.PRNGKey(args.seed)
     results, start = [], time.perf_counter()
@@ -225,6 +227,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from sc3jax.agents import checkpoint
     from sc3jax.evaluation import evaluate, format_table, pooled
+    from sc3jax.evaluation.evaluate import check_episodes
     from sc3jax.schemes import get_scheme
 
     args.baselines = _scheme_list(args.baselines)
@@ -234,6 +237,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
     config = _agent_config(args)
     scenario = _scenario(args)
+    check_episodes(args.episodes, scenario)
     out = _out_dir(args.out, args.overwrite)
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)
     start = time.perf_counter()

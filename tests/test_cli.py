@@ -85,6 +85,20 @@ def _bad_inputs(tmp_path):
             "--chunk-size: must be an integer >= 1",
         ),
         (["sweep", "--grid", "B_max=2e4", "--out", str(a_file)], "is a file"),
+        (["evaluate", "--episodes", str(10**12)], "GiB, more than this machine's"),
+        (["train", *tiny, "--episodes", str(10**12), "--out", str(tmp_path / "u")], "GiB"),
+        (
+            [
+                "sweep",
+                "--grid",
+                "B_max=2e4",
+                "--episodes",
+                str(10**12),
+                "--out",
+                str(tmp_path / "v"),
+            ],
+            "episodes: 1000000000000 episodes x 40 cycles need about",
+        ),
     ]
 
 

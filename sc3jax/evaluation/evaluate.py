@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import time
 from typing import Any
 
@@ -164,10 +165,39 @@ def _evaluate_jit(scenario: Scenario, bound: BoundScheme, key: Array, episodes: 
     return _summary_and_costs(scenario, bound, key, episodes)
 
 
-def check_episodes(episodes: int) -> None:
-    """`episodes` must be an int >= 2 (a CI needs two); raises a `ValueError` naming it."""
+def check_episodes(episodes: int, scenario: Scenario | None = None, points: int = 1) -> None:
+    """`episodes` must be an int >= 2 (a CI needs two), and, given the scenario, its
+    per-cycle arrays must fit in memory (`evaluation_bytes` against the machine's physical
+    memory); raises a `ValueError` naming it and the estimate."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 2:
         raise ValueError(f"episodes: must be an integer >= 2, got {episodes!r}")
+    if scenario is None:
+        return
+    need, have = evaluation_bytes(scenario, episodes) * points, physical_memory()
+    if have and need > have:
+        raise ValueError(f"episodes: {episodes} episodes x {scenario.horizon} cycles"
+                         f"{f' x {points} points' if points > 1 else ''} need about "
+                         f"{need / 2**30:.3g} GiB, more than this machine's "
+                         f"{have / 2**30:.3g} GiB; evaluate fewer episodes")  # fmt: skip
+
+
+def evaluation_bytes(scenario: Scenario, episodes: int) -> int:
+    """A lower estimate of the memory one evaluation holds: every episode's per-cycle
+    record (`run_episode`: about 12 scalars and 4 K-vectors per cycle) and its state (x,
+    x̂, P), in the scenario's dtype. An estimate for refusing requests that cannot fit,
+    not a measurement."""
+    K, n = scenario.num_sensors, scenario.Phi.shape[-1]
+    per_cycle = 12 + 4 * K
+    per_episode = per_cycle * scenario.horizon + 2 * n + n * n
+    return int(episodes) * per_episode * np.dtype(scenario.Phi.dtype).itemsize
+
+
+def physical_memory() -> int:
+    """Bytes of physical memory of this machine (0 where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 0
 
 
 def _result(name: str, summary: dict, episode_cost: Array, episodes: int) -> EvalResult:
@@ -208,7 +238,7 @@ def evaluate(
     Returns:
       An `EvalResult` (means over finite episodes, 95% CI, diverged fraction, ...).
     """
-    check_episodes(episodes)
+    check_episodes(episodes, scenario)
     bound = bind(scheme, name)
     summary, episode_cost = _evaluate_jit(scenario, bound, key, episodes, False)
     return _result(bound.name, summary, episode_cost, episodes)
@@ -224,7 +254,7 @@ def evaluate_timed(
     """`evaluate`, compiled ahead of time: (result, compile seconds, run seconds), so that a
     scheme's time per cycle (run seconds / (episodes · horizon), all episodes vmapped) is
     measured without its compilation."""
-    check_episodes(episodes)
+    check_episodes(episodes, scenario)
     bound = bind(scheme, name)
     start = time.perf_counter()
     compiled = _evaluate_jit.lower(scenario, bound, key, episodes=episodes, stacked=False).compile()
@@ -249,7 +279,7 @@ def evaluate_stacked(
     the summaries of the schemes it started from (`episode_metrics`), evaluated on the same
     keys in the same program, so a sweep need not evaluate them again.
     """
-    check_episodes(episodes)
+    check_episodes(episodes, jax.tree.map(lambda a: a[0], scenarios), points=scenarios.Phi.shape[0])
     summary, starts = _evaluate_jit(scenarios, bind(scheme), key, episodes, True)
     return (summary, starts) if with_starts else summary
 

@@ -30,6 +30,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from sc3jax import agents
 from sc3jax.evaluation.evaluate import (
+    check_episodes,
     episode_metrics,
     evaluate_stacked,
     masked_episode_cost,
@@ -191,6 +192,7 @@ def run_sweep(
     bounds = [n for n in schemes if "drl" in schemes and _is_prescient(n)]
     points = grid.points()
     scenarios = [grid.scenario(p) for p in points]  # validates every point before compiling
+    check_episodes(episodes, scenarios[0], points=min(chunk_size, len(points)))
     out_dir = Path(out_dir)
     chunk_dir = out_dir / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
