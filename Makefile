@@ -24,9 +24,9 @@ test-all: lint
 	$(PY) -m pytest -q -n 2 -m ""
 
 # The main job: train the PPO allocator (tuned preset, B_max = 50 kHz, 4e5 steps), then
-# evaluate it next to every baseline on 1000 common-random-number episodes.
+# evaluate it next to every baseline on 1000 common-random-number episodes (replaces runs/main).
 run: install
-	.venv/bin/sc3jax train --seeds 1 --out runs/main
+	.venv/bin/sc3jax train --seeds 1 --out runs/main --overwrite
 
 evaluate: install
 	.venv/bin/sc3jax evaluate --b-max 50000 --episodes 1000 --seed 0
