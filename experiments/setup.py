@@ -10,7 +10,6 @@ runs on one core). Flags the user already set in `XLA_FLAGS` win.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -18,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import sc3jax
-from sc3jax.files import versions, write_atomic
+from sc3jax.files import json_text, versions, write_atomic
 
 #: Most XLA host devices a figure script asks for.
 MAX_DEVICES = 8
@@ -77,7 +76,7 @@ def output_paths(out: Path, name: str) -> dict[str, Path]:
 
 def write_json(path: Path, payload: dict) -> None:
     """Write `payload` as JSON atomically (temporary file, then rename)."""
-    write_atomic(path, json.dumps(payload, indent=1, default=float))
+    write_atomic(path, json_text(payload))
 
 
 def load_average() -> list[float] | None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -21,7 +20,7 @@ from typing import Any
 from sc3jax import agents
 from sc3jax.configure import configure_cpu
 from sc3jax.evaluation import sweep
-from sc3jax.files import atomic_target, versions, write_atomic
+from sc3jax.files import atomic_target, json_text, versions, write_atomic
 from sc3jax.loop.scenario import SYSTEMS
 from sc3jax.schemes import scheme_names
 
@@ -101,7 +100,7 @@ def _write_json(path: str, config: dict, scenario, results: list, reference=None
             entries[r.scheme].update(paired_difference(r, reference).to_dict())
     payload = {"config": config, "scenario": scenario.to_dict(), "results": entries,
                "versions": versions()}  # fmt: skip
-    write_atomic(path, json.dumps(payload, indent=1))
+    write_atomic(path, json_text(payload))
 
 
 def _list(values: list[str] | None) -> list[str]:
@@ -363,7 +362,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                           "seeds": args.seeds if drl else None},
                "scenario": grid.scenario(grid.points()[0]).to_dict(),
                "versions": versions()}  # fmt: skip
-    write_atomic(out / "sweep.json", json.dumps(payload, indent=1))
+    write_atomic(out / "sweep.json", json_text(payload))
     print(f"{len(rows)} rows in {elapsed:.1f} s -> {out / 'results.csv'}")
     return 0
 

@@ -7,10 +7,13 @@ or none — never a half-written one (the rename is atomic on POSIX file systems
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 
 def temporary_beside(path: Path) -> Path:
@@ -51,3 +54,22 @@ def versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             found[name] = "unknown"
     return found
+
+
+def json_text(payload: Any, indent: int | None = 1) -> str:
+    """`payload` as strict JSON: a non-finite number (a numerical failure, reported by the
+    result's own fields such as `nonfinite`) becomes null, never a `NaN`/`Infinity` token
+    that other JSON readers reject; NumPy scalars and arrays become numbers and lists."""
+    return json.dumps(_finite_or_null(payload), indent=indent, allow_nan=False)
+
+
+def _finite_or_null(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):  # NumPy / JAX
+        return _finite_or_null(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -216,3 +216,12 @@ def test_csv_has_no_nan_tokens_and_names_nonfinite_fields(tmp_path):
         "a,1.5,,,",
         "b,,,,cost_mean diff_mean",
     ]
+
+
+def test_result_json_is_strict_json():
+    from sc3jax.files import json_text
+
+    payload = {"a": float("nan"), "b": np.float32(1.5), "c": np.array([1.0, np.inf]), "d": (1,)}
+    text = json_text(payload, indent=None)
+    assert text == '{"a": null, "b": 1.5, "c": [1.0, null], "d": [1]}'
+    json.loads(text, parse_constant=lambda token: pytest.fail(f"non-strict token {token}"))
