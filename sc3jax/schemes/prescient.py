@@ -8,13 +8,14 @@ the episode's summed expected cost Σ_t tr(M P_t) over the whole allocation sequ
 by default, plus any trained agents given) play in that very episode, recorded with
 `episode.run_episode`, and the constant equal splits over each subset of sensors (the
 "corners": near instability the best sequences live there, where descent from greedy
-never arrives). The best few candidates by cost descend by `planning.mirror_descent`
-(`descents`); the best of all is replayed in the
-ordinary environment on the episode's own draws, so its sampled cost sits in the same
-table as every other scheme's. The chosen sequence is never worse than any start's on
+never arrives). The best `descents` candidates by cost descend by
+`planning.mirror_descent`; the best of all is replayed in the ordinary environment on
+the episode's own draws, so its sampled cost sits in the same table as every other
+scheme's. The chosen sequence is never worse than any start's on
 this objective, so no start scheme beats it there on any episode; where a scheme beats it
 on the sampled cost in expectation, the optimiser is too weak (`plan` reports the starts'
-costs to measure that).
+costs to measure that). `for_episode` also returns the start schemes' episodes by name:
+they are those schemes' own evaluation on the same keys, so a sweep does not rerun them.
 
 It needs ``signal_variance="innovation"`` (the default): then the covariance recursion
 does not depend on the noise, and the objective is the exact expected cost given the
