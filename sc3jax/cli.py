@@ -277,11 +277,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _with_agents(name: str, trained: tuple) -> Any:
     """Scheme `name`; a `prescient` bound gets the trained agents among its starts."""
-    from sc3jax.schemes import bind
-    from sc3jax.schemes.prescient import Prescient
+    from sc3jax.schemes.registry import bind, is_non_causal
 
     bound = bind(name)
-    return bound.replace(params=trained) if isinstance(bound.factory, Prescient) else bound
+    return bound.replace(params=trained) if is_non_causal(bound) else bound
 
 
 def _parse_grid(tokens: list[str]) -> dict[str, tuple]:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 from flax import serialization
 
 from sc3jax.agents.registry import get_agent, num_agents, spec_of
@@ -93,10 +94,10 @@ def _check_shapes(path: Path, template: Any, state: Any) -> None:
     want = jax.tree_util.tree_flatten_with_path(template)[0]
     got = jax.tree.leaves(state)
     for (where, expected), loaded in zip(want, got, strict=True):
-        if tuple(jax.numpy.shape(loaded)) != tuple(jax.numpy.shape(expected)):
+        if np.shape(loaded) != np.shape(expected):
             raise ValueError(
                 f"checkpoint file {path / STATE_FILE}: {jax.tree_util.keystr(where)} has shape "
-                f"{jax.numpy.shape(loaded)}, but config.json gives {jax.numpy.shape(expected)}"
+                f"{np.shape(loaded)}, but config.json gives {np.shape(expected)}"
             )
 
 

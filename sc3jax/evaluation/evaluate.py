@@ -167,13 +167,15 @@ def _evaluate_jit(scenario: Scenario, bound: BoundScheme, key: Array, episodes: 
 
 def check_episodes(episodes: int, scenario: Scenario | None = None, points: int = 1) -> None:
     """`episodes` must be an int >= 2 (a CI needs two), and, given the scenario, its
-    per-cycle arrays must fit in memory (`evaluation_bytes` against the machine's physical
+    per-cycle arrays must fit in memory (`evaluation_bytes` of a scenario or a stack, times
+    `points` copies held at once, e.g. a sweep's chunk, against the machine's physical
     memory); raises a `ValueError` naming it and the estimate."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 2:
         raise ValueError(f"episodes: must be an integer >= 2, got {episodes!r}")
     if scenario is None:
         return
     need, have = evaluation_bytes(scenario, episodes) * points, physical_memory()
+    points *= evaluated_points(scenario)
     if have and need > have:
         raise ValueError(f"episodes: {episodes} episodes x {scenario.horizon} cycles"
                          f"{f' x {points} points' if points > 1 else ''} need about "
@@ -181,15 +183,21 @@ def check_episodes(episodes: int, scenario: Scenario | None = None, points: int 
                          f"{have / 2**30:.3g} GiB; evaluate fewer episodes")  # fmt: skip
 
 
+def evaluated_points(scenario: Scenario) -> int:
+    """How many scenarios a (possibly stacked) scenario holds: its leading axes."""
+    return int(np.prod(scenario.Phi.shape[:-2], dtype=np.int64))
+
+
 def evaluation_bytes(scenario: Scenario, episodes: int) -> int:
     """A lower estimate of the memory one evaluation holds: every episode's per-cycle
     record (`run_episode`: about 12 scalars and 4 K-vectors per cycle) and its state (x,
-    x̂, P), in the scenario's dtype. An estimate for refusing requests that cannot fit,
-    not a measurement."""
-    K, n = scenario.num_sensors, scenario.Phi.shape[-1]
+    x̂, P), in the scenario's dtype, times the scenarios of a stack. An estimate for
+    refusing requests that cannot fit, not a measurement."""
+    K, n = scenario.C.shape[-2], scenario.Phi.shape[-1]
     per_cycle = 12 + 4 * K
     per_episode = per_cycle * scenario.horizon + 2 * n + n * n
-    return int(episodes) * per_episode * np.dtype(scenario.Phi.dtype).itemsize
+    return (int(episodes) * per_episode * evaluated_points(scenario)
+            * np.dtype(scenario.Phi.dtype).itemsize)  # fmt: skip
 
 
 def physical_memory() -> int:
@@ -279,7 +287,7 @@ def evaluate_stacked(
     the summaries of the schemes it started from (`episode_metrics`), evaluated on the same
     keys in the same program, so a sweep need not evaluate them again.
     """
-    check_episodes(episodes, jax.tree.map(lambda a: a[0], scenarios), points=scenarios.Phi.shape[0])
+    check_episodes(episodes, scenarios)
     summary, starts = _evaluate_jit(scenarios, bind(scheme), key, episodes, True)
     return (summary, starts) if with_starts else summary
 

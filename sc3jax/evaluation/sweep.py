@@ -41,8 +41,13 @@ from sc3jax.evaluation.evaluate import (
 )
 from sc3jax.files import atomic_target, versions, write_atomic
 from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario, stack
-from sc3jax.schemes.prescient import Prescient
-from sc3jax.schemes.registry import FixedScheme, bind, get_scheme, scheme_names
+from sc3jax.schemes.registry import (
+    FixedScheme,
+    bind,
+    get_scheme,
+    is_non_causal,
+    scheme_names,
+)
 
 Array = jax.Array
 
@@ -189,7 +194,7 @@ def run_sweep(
             get_scheme(name)
     if "drl" in schemes and drl is None:
         raise ValueError("schemes: 'drl' needs a trainer (use sc3jax.evaluation.sweep.drl_runner)")
-    bounds = [n for n in schemes if "drl" in schemes and _is_prescient(n)]
+    bounds = [n for n in schemes if "drl" in schemes and _is_bound(n)]
     points = grid.points()
     scenarios = [grid.scenario(p) for p in points]  # validates every point before compiling
     check_episodes(episodes, scenarios[0], points=min(chunk_size, len(points)))
@@ -231,7 +236,7 @@ def run_sweep(
             drl_rows, drl_costs = drl(chunk_points, stacked, key, bounds)
             chunk_rows += drl_rows
             costs.update(drl_costs)
-        for name in [n for n in schemes if _is_prescient(n) and n not in bounds]:
+        for name in [n for n in schemes if _is_bound(n) and n not in bounds]:
             summary, starts = jax.device_get(
                 evaluate_stacked(stacked, name, key, episodes, with_starts=True)
             )
@@ -323,8 +328,9 @@ def _family_settings(name: str) -> dict | None:
     return dataclasses.asdict(target) if dataclasses.is_dataclass(target) else None
 
 
-def _is_prescient(name: str) -> bool:
-    return name != "drl" and isinstance(bind(name).factory, Prescient)
+def _is_bound(name: str) -> bool:
+    """Whether scheme `name` is a non-causal bound (plans per episode, e.g. prescient)."""
+    return name != "drl" and is_non_causal(bind(name))
 
 
 def write_csv(rows: list[dict], path: str | Path) -> None:
@@ -381,9 +387,9 @@ def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, see
                                          f"drl_seed{i}") for i in range(seeds))  # fmt: skip
         bound = bind(name).replace(params=trained)
         metrics, starts = episode_metrics(scn, bound, eval_key, episodes, with_starts=True)
-        registered = {n: summarize_with_costs(m) for n, m in starts.items()
-                      if n in bound.factory.starts}  # fmt: skip
-        return summarize_with_costs(metrics), registered
+        agent_names = {agent.name for agent in trained}  # the agents have their own rows
+        others = {n: summarize_with_costs(m) for n, m in starts.items() if n not in agent_names}
+        return summarize_with_costs(metrics), others
 
     bound_summaries = {
         name: jax.vmap(functools.partial(bound_summary, name))(by_point, point_scenarios)

@@ -33,9 +33,7 @@ def greedy_starts(K: int) -> np.ndarray:
     points. Exponentiated gradient keeps a zero share at zero, so the set starts are what
     explore "switch these sensors off"; single-sensor vertices are evaluated, not moved.
     """
-    if K == 1:
-        sets = np.ones((1, 1))  # one sensor: its whole share is the only start
-    elif K <= MAX_ENUMERATED_SENSORS:
+    if K <= MAX_ENUMERATED_SENSORS:
         sets = all_subsets(K, min_size=2).astype(float)
     else:
         drop = [()] + [(i,) for i in range(K)] + list(itertools.combinations(range(K), 2))

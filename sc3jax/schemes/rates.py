@@ -31,7 +31,7 @@ DEAD_SENSOR_FACTOR = 2.0
 def all_subsets(K: int, min_size: int = 1) -> np.ndarray:
     """Indicator rows (S, K) of every subset of {0..K-1} with at least `min_size` members."""
     rows = [[(i >> k) & 1 for k in range(K)] for i in range(1, 2**K)]
-    return np.array([r for r in rows if sum(r) >= min_size], dtype=bool)
+    return np.array([r for r in rows if sum(r) >= min_size], dtype=bool).reshape(-1, K)
 
 
 def rate_fns(
