@@ -15,7 +15,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from sc3jax import agents
 from sc3jax.configure import configure_cpu
@@ -35,12 +35,17 @@ def _scenario(args: argparse.Namespace):
     if args.b_max is not None:
         overrides["B_max"] = args.b_max
     if args.scenario:
+        if args.num_sensors is not None or args.num_states is not None:
+            raise ValueError("--num-sensors/--num-states: size the built-in scenario; a "
+                             "--scenario file fixes its own sizes")  # fmt: skip
         scenario = Scenario.from_json(args.scenario)
         if overrides:
             data = {**scenario.to_dict(), **overrides}
             scenario = Scenario.from_dict(data)
         return scenario
-    return paper_scenario(scenario_seed=args.scenario_seed, system=args.system, **overrides)
+    return paper_scenario(scenario_seed=args.scenario_seed, system=args.system,
+                          num_sensors=args.num_sensors, num_states=args.num_states,
+                          **overrides)  # fmt: skip
 
 
 def _unusable_dir(out: Path) -> str | None:
@@ -83,8 +88,24 @@ def _out_file(path: str | None, overwrite: bool) -> None:
         raise ValueError(f"--out {path}: {reason}")
 
 
+#: The reference of the paired differences when `--paired-vs` is not given (if evaluated).
+DEFAULT_PAIRED_VS = "greedy"
+
+
+def _paired_name(requested: str | None, evaluated: list[str]) -> str | None:
+    """The `--paired-vs` reference among the `evaluated` names, checked before any work:
+    by default `DEFAULT_PAIRED_VS` when evaluated (else none); '' for none; a name that
+    will not be evaluated is refused."""
+    if requested is None:
+        return DEFAULT_PAIRED_VS if DEFAULT_PAIRED_VS in evaluated else None
+    if requested and requested not in evaluated:
+        raise ValueError(f"--paired-vs: {requested!r} is not among the evaluated schemes "
+                         f"({', '.join(evaluated)}); name one of them, or '' for none")  # fmt: skip
+    return requested or None
+
+
 def _reference(results: list, name: str | None):
-    """The result of the `--paired-vs` scheme (None when not asked for or not evaluated)."""
+    """The result of the scheme `name` (None for none)."""
     return next((r for r in results if r.scheme == name), None) if name else None
 
 
@@ -132,6 +153,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         get_scheme(name)
     scenario = _scenario(args)
     check_episodes(args.episodes, scenario)
+    args.paired_vs = _paired_name(args.paired_vs, args.schemes)
     _out_file(args.out, args.overwrite)
     key = jax.random.PRNGKey(args.seed)
     results, start = [], time.perf_counter()
@@ -237,6 +259,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = _agent_config(args)
     scenario = _scenario(args)
     check_episodes(args.episodes, scenario)
+    seed_names = [f"drl_seed{i}" for i in range(args.seeds)]
+    args.paired_vs = _paired_name(args.paired_vs, ["drl", *seed_names, *args.baselines])
     out = _out_dir(args.out, args.overwrite)
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)
     start = time.perf_counter()
@@ -250,8 +274,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     _write_metrics_csv(out / "metrics.csv", metrics)
 
     eval_key = jax.random.PRNGKey(args.eval_seed)
-    trained = tuple(agents.as_scheme(agents.select_agent(states, i), config, f"drl_seed{i}")
-                    for i in range(args.seeds))  # fmt: skip
+    trained = tuple(agents.as_scheme(agents.select_agent(states, i), config, name)
+                    for i, name in enumerate(seed_names))  # fmt: skip
     seeds = [evaluate(scenario, agent, eval_key, episodes=args.episodes) for agent in trained]
     # a prescient bound also starts from the sequences of the agents just trained
     baselines = [evaluate(scenario, _with_agents(n, trained), eval_key, episodes=args.episodes,
@@ -320,9 +344,13 @@ def _load_grid_file(path: str) -> dict[str, Any]:
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
     try:
-        data = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise ValueError(f"grid file {path}: {err}") from err
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise ValueError(f"grid file {path}: not UTF-8 text ({err.reason})") from err
+    except OSError as err:
+        raise ValueError(f"grid file {path}: cannot read it ({err.strerror})") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"grid file {path}: not valid TOML ({err})") from err
     if not isinstance(data.get("axes"), dict):
         raise ValueError(f"grid file {path}: needs an [axes] table, e.g. B_max = [20e3, 50e3]")
     return data
@@ -335,7 +363,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if not axes:
         raise ValueError("--grid: give at least one axis (--grid NAME=V1,V2 or --grid-file)")
     if "scenario_seed" in axes:
-        axes["scenario_seed"] = tuple(int(v) for v in axes["scenario_seed"])
+        axes["scenario_seed"] = tuple(  # TOML/--grid numbers as seeds; Grid checks the rest
+            int(v) if isinstance(v, float) and v.is_integer() else v for v in axes["scenario_seed"]
+        )
     overrides = {"B_max": args.b_max} if args.b_max is not None else {}
     grid = sweep.Grid(axes=axes, system=spec.get("system", args.system),
                       scenario_seed=int(spec.get("scenario_seed", args.scenario_seed)),
@@ -378,6 +408,14 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario-seed", type=int, default=0,
                    help="seed of the sensor positions and P1 of the built-in scenario "
                         "(default: %(default)s)")  # fmt: skip
+    p.add_argument(
+        "--num-sensors",
+        type=int,
+        metavar="K",
+        help="sensors of the built-in scenario (default: one per state)",
+    )
+    p.add_argument("--num-states", type=int, metavar="N",
+                   help="states of the random system k10 (default: 10)")  # fmt: skip
 
 
 def _number_or_text(text: str) -> Any:
@@ -430,16 +468,23 @@ def _add_overwrite_arg(p: argparse.ArgumentParser) -> None:
 def _add_paired_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--paired-vs",
-        default="greedy",
+        default=None,
         metavar="NAME",
-        help="reference scheme of the paired differences (same draws, 95%% CI); "
-        "skipped when it is not evaluated; '' for none (default: %(default)s)",
+        help="reference scheme of the paired differences (same draws, 95%% CI), one of the "
+        f"evaluated ones; '' for none (default: {DEFAULT_PAIRED_VS} when it is evaluated)",
     )
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (the usage block is for --help, not for a typo)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The `sc3jax` argument parser (choices and agent flags from the registries)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="sc3jax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="command", required=True)
@@ -495,22 +540,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: Seeds are 64-bit signed integers (jax.random.key's range).
+#: Seeds are 64-bit signed integers (jax.random.key's range); the scenario seed seeds
+#: NumPy, which takes non-negative ones.
 SEED_RANGE = (-(2**63), 2**63 - 1)
+_SEED_LOW = {"seed": (SEED_RANGE[0], "-2**63"), "eval_seed": (SEED_RANGE[0], "-2**63"),
+             "scenario_seed": (0, "0")}  # fmt: skip
 
 
 def _check_seeds(args: argparse.Namespace) -> None:
-    for dest in ("seed", "eval_seed", "scenario_seed"):
+    for dest, (low, low_text) in _SEED_LOW.items():
         value = getattr(args, dest, None)
-        if value is not None and not SEED_RANGE[0] <= value <= SEED_RANGE[1]:
+        if value is not None and not low <= value <= SEED_RANGE[1]:
             flag = "--" + dest.replace("_", "-")
-            raise ValueError(f"{flag}: must be an integer in [-2**63, 2**63 - 1], got {value}")
+            raise ValueError(f"{flag}: must be an integer in [{low_text}, 2**63 - 1], got {value}")
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `sc3jax`; returns the exit status (2 for bad input)."""
     configure_cpu()  # before JAX starts its CPU backend; a user's XLA_FLAGS win
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as done:  # --help (0) or a one-line usage error (2, `_Parser`)
+        return done.code if isinstance(done.code, int) else 2
     try:
         _check_seeds(args)
         return args.func(args)

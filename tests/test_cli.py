@@ -1,6 +1,6 @@
-"""The command line (sc3jax.cli): evaluate writes reproducible results, errors name the
-field, list options and grid axes take commas and/or spaces, agent flags are checked
-against --algo's config."""
+"""The command line (sc3jax.cli): evaluate writes reproducible results, list options and
+grid axes take commas and/or spaces, agent flags are checked against --algo's config. Bad
+input, by class: tests/test_bad_inputs.py."""
 
 import json
 
@@ -31,85 +31,6 @@ def test_cli_writes_results_with_config_and_scenario(tmp_path, capsys):
                "--episodes", "64", "--seed", "1", "--out", str(tmp_path / "r2.json")])  # fmt: skip
     again = json.loads((tmp_path / "r2.json").read_text())["results"]["equal"]
     assert again == data["results"]["equal"]
-
-
-@pytest.mark.parametrize(
-    "argv, field",
-    [
-        (["--b-max", "-5"], "B_max"),
-        (["--schemes", "equal", "bogus"], "bogus"),
-        (["--schemes", "equal,mpc:H=0,S=4"], "scheme mpc: H must be an integer in [1, 40]"),
-        (["--schemes", "mpc:depth=3"], "parameter 'depth=3'"),
-        (["--schemes", "prescient:iters=-1"], "scheme prescient: iters"),
-    ],
-)
-def test_cli_errors_name_the_field(argv, field, capsys):
-    assert main(["evaluate", "--episodes", "10", *argv]) == 2
-    assert field in capsys.readouterr().err
-
-
-def test_cli_malformed_scenario_file(tmp_path, capsys):
-    bad = tmp_path / "bad.json"
-    bad.write_text("{not json")
-    assert main(["evaluate", "--scenario", str(bad)]) == 2
-    assert "JSON" in capsys.readouterr().err
-
-
-def _bad_inputs(tmp_path):
-    """(argv, text the one-line error must contain) for bad paths, files and values."""
-    run = tmp_path / "run"
-    run.mkdir()
-    (run / "metrics.csv").write_text("an earlier run\n")
-    a_file = tmp_path / "a_file"
-    a_file.write_text("x")
-    latin = tmp_path / "latin.json"
-    latin.write_bytes(b'{"B_max": "\xe9"}')
-    listed = tmp_path / "list.json"
-    listed.write_text("[1, 2]")
-    tiny = ["--total-steps", "256", "--num-steps", "128", "--minibatch-size", "64"]
-    return [
-        (["train", *tiny, "--out", str(run)], "--overwrite"),
-        (["train", *tiny, "--out", str(a_file)], "is a file, not a directory"),
-        (["train", *tiny, "--out", str(a_file / "sub")], "cannot create the directory"),
-        (["evaluate", "--out", str(a_file)], "exists; pass --overwrite"),
-        (["evaluate", "--out", str(tmp_path)], "is a directory"),
-        (["evaluate", "--out", str(a_file / "r.json")], "a_file is a file"),
-        (["evaluate", "--scenario", str(tmp_path / "missing.json")], "cannot read"),
-        (["evaluate", "--scenario", str(tmp_path)], "cannot read"),
-        (["evaluate", "--scenario", str(latin)], "not UTF-8"),
-        (["evaluate", "--scenario", str(listed)], "expected a JSON object"),
-        (["evaluate", "--seed", str(2**70)], "--seed: must be an integer in [-2**63"),
-        (["train", "--eval-seed", str(-(2**64)), "--out", str(tmp_path / "t")], "--eval-seed"),
-        (
-            ["sweep", "--grid", "B_max=2e4", "--chunk-size", "0", "--out", str(tmp_path / "s")],
-            "--chunk-size: must be an integer >= 1",
-        ),
-        (["sweep", "--grid", "B_max=2e4", "--out", str(a_file)], "is a file"),
-        (["evaluate", "--episodes", str(10**12)], "GiB, more than this machine's"),
-        (["train", *tiny, "--episodes", str(10**12), "--out", str(tmp_path / "u")], "GiB"),
-        (
-            [
-                "sweep",
-                "--grid",
-                "B_max=2e4",
-                "--episodes",
-                str(10**12),
-                "--out",
-                str(tmp_path / "v"),
-            ],
-            "episodes: 1000000000000 episodes x 40 cycles need about",
-        ),
-    ]
-
-
-def test_bad_paths_files_and_values_exit_2_with_one_line(tmp_path, capsys):
-    for argv, text in _bad_inputs(tmp_path):
-        assert main(argv) == 2, argv
-        err = capsys.readouterr().err
-        assert text in err and err.count("\n") == 1 and "Traceback" not in err, (argv, err)
-    # the refused train left the earlier run as it was
-    assert (tmp_path / "run" / "metrics.csv").read_text() == "an earlier run\n"
-    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["metrics.csv"]
 
 
 # --------------------------------------------------------------------------- list options

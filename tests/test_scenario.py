@@ -310,3 +310,25 @@ def test_stack_and_vmap():
 def test_stack_rejects_mixed_static_fields():
     with pytest.raises(ValueError, match="stack"):
         scenario.stack([paper_scenario(), paper_scenario(horizon=10)])
+
+
+def test_num_sensors_and_num_states_size_the_built_in_systems():
+    base = paper_scenario()
+    many = paper_scenario(num_sensors=10)
+    assert many.num_sensors == 10 and many.num_states == 4
+    np.testing.assert_array_equal(np.asarray(many.C), np.eye(4)[np.arange(10) % 4])
+    assert many.g.shape == many.p.shape == many.sigma_w2.shape == (10,)
+    # num_sensors = n (and num_states = 10 for k10) reproduce the default draws
+    np.testing.assert_array_equal(np.asarray(paper_scenario(num_sensors=4).g), base.g)
+    square = paper_scenario(system="k10", num_states=20)
+    assert square.num_sensors == square.num_states == 20
+    rho = np.abs(np.linalg.eigvals(np.asarray(square.Phi, np.float64))).max()
+    np.testing.assert_allclose(rho, scenario.K10_SPECTRAL_RADIUS, rtol=1e-5)
+    np.testing.assert_array_equal(
+        np.asarray(paper_scenario(system="k10", num_states=10).Phi),
+        np.asarray(paper_scenario(system="k10").Phi),
+    )
+    for bad in ({"num_sensors": 0}, {"num_sensors": True}, {"num_sensors": 2.0},
+                {"num_states": 6}):  # fmt: skip
+        with pytest.raises(ValueError, match=rf"^{next(iter(bad))}"):
+            paper_scenario(**bad)

@@ -40,7 +40,7 @@ from sc3jax.evaluation.evaluate import (
     summarize_with_costs,
 )
 from sc3jax.files import atomic_target, versions, write_atomic
-from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario, stack
+from sc3jax.loop.scenario import SYSTEMS, Scenario, make_scenario, paper_scenario, stack
 from sc3jax.schemes.registry import (
     FixedScheme,
     bind,
@@ -75,6 +75,21 @@ AXES: dict[str, Callable[[dict, Any], None]] = {
 SCENARIO_AXES = ("system", "scenario_seed")
 
 
+def _check_axis_value(name: str, value: Any) -> None:
+    """A grid value of the right kind (field axes: real numbers; system: a known system;
+    scenario_seed: an integer ≥ 0), else a ValueError naming the axis."""
+    if name == "system":
+        if value not in SYSTEMS:
+            raise ValueError(f"grid axis 'system': unknown system {value!r}; one of {SYSTEMS}")
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"grid axis {name!r}: values must be numbers, got {value!r}")
+    if not np.isfinite(value):
+        raise ValueError(f"grid axis {name!r}: values must be finite, got {value!r}")
+    if name == "scenario_seed" and (value < 0 or value != int(value)):
+        raise ValueError(f"grid axis 'scenario_seed': values must be integers >= 0, got {value!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class Grid:
     """Named axes (ordered) over scenario fields, on top of a built-in scenario.
@@ -97,6 +112,8 @@ class Grid:
                 raise ValueError(f"grid axis: unknown axis {name!r}; known axes are {known}")
             if len(values) == 0:
                 raise ValueError(f"grid axis {name!r}: needs at least one value")
+            for value in values:
+                _check_axis_value(name, value)
 
     def points(self) -> list[dict[str, Any]]:
         names = list(self.axes)

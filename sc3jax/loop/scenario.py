@@ -335,7 +335,12 @@ def _random_psd(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def paper_scenario(
-    scenario_seed: int = 0, system: str = "paper", dtype: Any = None, **overrides: Any
+    scenario_seed: int = 0,
+    system: str = "paper",
+    dtype: Any = None,
+    num_sensors: int | None = None,
+    num_states: int | None = None,
+    **overrides: Any,
 ) -> Scenario:
     """The paper's default scenario (§IV-A, model §2), or one of its other systems.
 
@@ -351,10 +356,17 @@ def paper_scenario(
         `K10_SPECTRAL_RADIUS` = 1.1 (mildly unstable, so that every swept
         bandwidth matters but the loop stays stabilisable), Γ = C = V = I.
 
+    With `num_sensors` = K sensors (default: one per state), sensor k observes state
+    k mod n (C = rows e_{k mod n}; K = n gives C = I) from its own position in the same
+    disc, with the paper's σ_w² and p; `num_states` = n sizes the random "k10" system
+    (model §2.3). The default draws are unchanged by either.
+
     Args:
       scenario_seed: NumPy seed of the sensor positions and P1 (and of Φ for "k10").
       system: one of `SYSTEMS` (above).
       dtype: array dtype (default: JAX's default float).
+      num_sensors: K ≥ 1 (default n).
+      num_states: n ≥ 1 of the "k10" system (default 10; the others have n = 4).
       **overrides: any scenario field (e.g. ``B_max=40e3``), validated like the rest.
 
     Returns:
@@ -362,8 +374,14 @@ def paper_scenario(
     """
     if system not in SYSTEMS:
         raise ValueError(f"system: unknown system {system!r}; choose one of {SYSTEMS}")
-    rng = np.random.default_rng(scenario_seed)
     n = 10 if system == "k10" else 4
+    if num_states is not None:
+        if system != "k10":
+            raise ValueError(f"num_states: only the random system 'k10' can be resized, "
+                             f"not {system!r} (n = 4)")  # fmt: skip
+        n = _checked_size("num_states", num_states)
+    K = n if num_sensors is None else _checked_size("num_sensors", num_sensors)
+    rng = np.random.default_rng(scenario_seed)
     Phi, Gamma, V = PHI1, GAMMA1, V1
     if system == "phi2":
         Phi = PHI2
@@ -375,7 +393,7 @@ def paper_scenario(
         A = rng.standard_normal((n, n))
         Phi = A * (K10_SPECTRAL_RADIUS / np.abs(np.linalg.eigvals(A)).max())
         Gamma, V = np.eye(n), np.eye(n)
-    distance, elevation = channel.sensor_geometry(rng, n)
+    distance, elevation = channel.sensor_geometry(rng, K)
     g = channel.large_scale_gain(channel.path_loss_db(distance, elevation))
     fields: dict[str, Any] = dict(
         Phi=Phi,
@@ -383,10 +401,10 @@ def paper_scenario(
         V=V,
         Q=0.01 * np.eye(n),
         R=0.01 * np.eye(n),
-        C=np.eye(n),
-        sigma_w2=np.full(n, 0.1),
+        C=np.eye(n)[np.arange(K) % n],
+        sigma_w2=np.full(K, 0.1),
         g=g,
-        p=np.full(n, 0.1),
+        p=np.full(K, 0.1),
         N0=10 ** (-174 / 10) * 1e-3,
         T=1e-3,
         eps=1e-5,
@@ -400,6 +418,19 @@ def paper_scenario(
     )
     fields.update(overrides)
     return make_scenario(dtype=dtype, **fields)
+
+
+#: Largest num_sensors / num_states `paper_scenario` builds (model §2.3).
+MAX_SYSTEM_SIZE = 1000
+
+
+def _checked_size(name: str, value: Any) -> int:
+    """`value` as a size in [1, MAX_SYSTEM_SIZE], else ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name}: must be an integer in [1, {MAX_SYSTEM_SIZE}], got {value!r}")
+    if not 1 <= value <= MAX_SYSTEM_SIZE:
+        raise ValueError(f"{name}: must be in [1, {MAX_SYSTEM_SIZE}], got {value}")
+    return int(value)
 
 
 def dbm_per_hz_to_w(dbm: float) -> float:
