@@ -208,12 +208,24 @@ def test_weak_channels_leave_budget_unspent(x64):
 # ------------------------------------------------------------------------ greedy
 
 
-@pytest.mark.slow  # float64 compilation of the objective, its gradient and the reference
-def test_expected_cost_fn_matches_posterior_cov(x64):
-    s = paper_scenario()
-    states = _states(jax.random.PRNGKey(5), s, 32)
-    B = jax.random.dirichlet(jax.random.PRNGKey(6), jnp.ones(4), (32, 8)) * s.B_max
-    B = B.at[:, :3, 0].set(0.0)  # silent sensors: π_k = 0
+@pytest.mark.parametrize(
+    "system, num_sensors",
+    [
+        # float64 compilation of the unrolled K×K form, its gradient and the reference
+        pytest.param("paper", None, marks=pytest.mark.slow),
+        ("k10", None),  # above MAX_UNROLLED_SENSORS: the n×n square-root form
+        ("paper", 16),
+    ],
+    ids=["K4n4", "K10n10", "K16n4"],
+)
+def test_expected_cost_fn_matches_posterior_cov_and_its_gradient(system, num_sensors, x64):
+    """The fast objective's value and closed-form gradient against the filter and autodiff
+    of it; silent sensors (π_k = 0) get a finite gradient."""
+    s = paper_scenario(system=system, num_sensors=num_sensors, B_max=100e3)
+    K = s.num_sensors
+    states = _states(jax.random.PRNGKey(5), s, 16)
+    B = jax.random.dirichlet(jax.random.PRNGKey(6), jnp.ones(K), (16, 6)) * s.B_max
+    B = B.at[:, :3, 0].set(0.0).at[:, 3, :2].set(0.0)
 
     @jax.jit
     def compare(B, states):
@@ -229,7 +241,7 @@ def test_expected_cost_fn_matches_posterior_cov(x64):
     np.testing.assert_allclose(f_value, f_ref, rtol=1e-10)
     assert np.all(np.isfinite(g))
     ok = np.all(np.isfinite(np.asarray(g_ref)), axis=-1)  # autodiff through √π is NaN at π = 0
-    assert ok.mean() > 0.5
+    assert ok.mean() > 0.3
     np.testing.assert_allclose(np.asarray(g)[ok], np.asarray(g_ref)[ok], rtol=1e-7, atol=1e-14)
 
 
@@ -239,6 +251,31 @@ def test_greedy_never_worse_than_equal(batch):
     f_equal = np.asarray(_trace_cost(_run("equal", states, s), states, s))
     assert np.all(f_greedy <= f_equal * (1 + 1e-5))
     assert np.mean(f_greedy < f_equal * (1 - 1e-3)) > 0.5
+
+
+def test_greedy_above_the_pair_drop_size_is_feasible_and_beats_its_fixed_points():
+    """K = 24 sensors on the 4-state plant: ranked-prefix starts (linear in K), the budget
+    met, never worse than equal or any single sensor with the whole budget."""
+    s = paper_scenario(num_sensors=24, B_max=100e3)
+    K = s.num_sensors
+    assert K > greedy.MAX_PAIR_DROP_SENSORS
+    states = _states(jax.random.PRNGKey(13), s, 16)
+    B = np.asarray(_run("greedy", states, s), np.float64)
+    assert np.all(np.isfinite(B)) and np.all(B >= 0)
+    assert np.all(B.sum(axis=1) <= float(s.B_max) * (1 + 1e-5))
+    f = np.asarray(_trace_cost(jnp.asarray(B, jnp.float32), states, s))
+    fixed = np.concatenate([np.full((1, K), 1.0 / K), np.eye(K)]) * float(s.B_max)
+    f_fixed = jax.vmap(lambda x: jax.vmap(lambda b: jnp.trace(s.M @ env.posterior_cov(b, x, s)))(
+        jnp.asarray(fixed, jnp.float32)))(states)  # fmt: skip
+    assert np.all(f <= np.asarray(f_fixed).min(axis=1) * (1 + 1e-5))
+    # the prefixes: nested equal splits over the best sensors alone, on the simplex
+    cost = jnp.asarray(np.random.default_rng(0).permutation(K), jnp.float32)
+    W = np.asarray(greedy.ranked_prefix_starts(cost))
+    assert W.shape == (K - 1, K)
+    np.testing.assert_allclose(W.sum(axis=1), 1.0, rtol=1e-6)
+    order = np.argsort(np.asarray(cost))
+    for m, row in enumerate(W, start=2):
+        assert set(np.flatnonzero(row)) == set(order[:m])
 
 
 @pytest.mark.slow  # its own float64 compilations of greedy and of a 4001-point grid

@@ -41,32 +41,34 @@ def posterior(P: Array, xhat: Array, h2: Array, B: Array, scenario: Scenario) ->
     D = channel.throughput_bits(channel.fbl_rate(B, h2, s.p, s.N0, s.T, s.eps), s.T)
     lam = channel.distortion_precision(D, s.rho, env.signal_variance(xhat, P, s))
     pi = channel.total_noise_precision(lam, s.sigma_w2)
-    CP = _matmul(s.C, P)
+    CP = matmul(s.C, P)
     eye = jnp.eye(s.num_sensors, dtype=P.dtype)
-    gain = _solve(eye + pi[:, None] * _matmul(CP, s.C.T), pi[:, None] * CP)
-    return control.symmetrize(P - _matmul(CP.T, gain))
+    gain = solve(eye + pi[:, None] * matmul(CP, s.C.T), pi[:, None] * CP)
+    return control.symmetrize(P - matmul(CP.T, gain))
 
 
-def _matmul(A: Array, B: Array) -> Array:
+def matmul(A: Array, B: Array) -> Array:
     """A @ B as a broadcast product and sum: the planners vmap these tiny products over
     starts, paths and episodes, where XLA's batched dot costs ~3x the fused elementwise
     form on CPU (measured on the 4×4 paper system, forward and backward)."""
     return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
 
 
-#: Up to this many sensors `_solve` is unrolled elimination; above it, a Gauss–Jordan loop.
+#: Up to this size (K sensors, or n states in `greedy`'s n×n form) `solve` is unrolled
+#: elimination, and `greedy`'s objective is written with K×K quantities; above, loops.
 MAX_UNROLLED_SENSORS = 6
 
 
-def _solve(A: Array, rhs: Array) -> Array:
-    """A⁻¹ rhs for A = I + Π Y (K, K), rhs (K, n).
+def solve(A: Array, rhs: Array) -> Array:
+    """A⁻¹ rhs for A = I + Π Y (K, K), rhs (K, n), or for a symmetric A ⪰ I.
 
     Gaussian elimination without pivoting: every leading principal minor of I + Π Y equals
     det(I + Π½ Y_k Π½) ≥ 1 and every pivot is a Schur complement of I + Π½ Y Π½ ⪰ I, so
-    ≥ 1. Batched small LAPACK solves cost ~15 µs per 4×4 system on CPU; elimination is
-    elementwise work that XLA fuses across the batch. Up to `MAX_UNROLLED_SENSORS` it is
-    unrolled (fastest); above, the unrolled program grows as K³ and K = 10 did not finish
-    compiling in 15 minutes inside the planners, so it is a K-step loop (`_gauss_jordan`).
+    ≥ 1 (likewise for a symmetric A ⪰ I). Batched small LAPACK solves cost ~15 µs per 4×4
+    system on CPU; elimination is elementwise work that XLA fuses across the batch. Up to
+    `MAX_UNROLLED_SENSORS` it is unrolled (fastest); above, the unrolled program grows as
+    K³ and K = 10 did not finish compiling in 15 minutes inside the planners, so it is a
+    K-step loop (`_gauss_jordan`).
     """
     K = A.shape[0]
     if K > MAX_UNROLLED_SENSORS:
@@ -89,7 +91,7 @@ def _solve(A: Array, rhs: Array) -> Array:
 
 def _gauss_jordan(A: Array, rhs: Array) -> Array:
     """A⁻¹ rhs by K pivot-free Gauss–Jordan steps in a `fori_loop` (the pivots are those
-    of Gaussian elimination, ≥ 1 here: `_solve`); one-hot masks instead of dynamic
+    of Gaussian elimination, ≥ 1 here: `solve`); one-hot masks instead of dynamic
     indexing keep each step elementwise (fusable across a vmapped batch)."""
     K = A.shape[0]
     eye = jnp.eye(K, dtype=A.dtype)
@@ -109,7 +111,7 @@ def _gauss_jordan(A: Array, rhs: Array) -> Array:
 def predict(P_post: Array, scenario: Scenario) -> Array:
     """P_{t+1|t} = Φ P_t Φᵀ + V (model §1.9)."""
     Phi = scenario.Phi
-    return control.symmetrize(_matmul(_matmul(Phi, P_post), Phi.T) + scenario.V)
+    return control.symmetrize(matmul(matmul(Phi, P_post), Phi.T) + scenario.V)
 
 
 def expected_cost(P_post: Array, scenario: Scenario) -> Array:
