@@ -2,12 +2,14 @@
 environment step, against K (model §2, §3).
 
     .venv/bin/python -m experiments.bench_scale [--quick] [--out DIR] [--envs 64]
-        [--sensors 1 2 4 10 16 20 50 100] [--square 2 4 10 20 50 100]
+        [--sensors 1 2 4 10 16 20 50 100] [--square 2 4 10 20]
         [--schemes equal sensing communication greedy mpc] [--mpc-max 10]
 
 Two families of scenarios (`paper_scenario(num_sensors=K, num_states=n)`):
   - "n=4": K sensors observing the paper's 4-state plant (sensor k reads state k mod 4);
-  - "K=n": the random system "k10" resized to n = K states, one sensor per state.
+  - "K=n": the random system "k10" resized to n = K states, one sensor per state (its
+    greedy costs K n² + n³ per allocation and start: K = n = 50, 100 are left out of the
+    default list, at about 1e9 and 1e10 operations per greedy cycle by count).
 For each K and scheme: the compile time and the time per env-cycle of the scheme jitted
 and vmapped over `--envs` states (best of `--repeats` calls); for the environment, the
 time per env-step of `env.step_bandwidth` (equal allocation) at 1 and `--step-envs`
@@ -37,7 +39,7 @@ from sc3jax.schemes.baselines import equal
 
 NAME = "bench_scale"
 SENSORS = (1, 2, 4, 10, 16, 20, 50, 100)
-SQUARE = (2, 4, 10, 20, 50, 100)
+SQUARE = (2, 4, 10, 20)
 SCHEMES = ("equal", "sensing", "communication", "greedy", "mpc")
 QUICK = {"sensors": (1, 4, 16), "square": (4, 10), "envs": 8, "step_envs": 64}
 #: Smallest K in the fitted growth exponent (below, constant overheads dominate).

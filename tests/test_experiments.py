@@ -37,7 +37,7 @@ AXES = {"cost_vs_bmax": ["B_max"], "state_input_cost": ["B_max"], "throughput": 
 #: Every module of experiments/ (importing any of them must not touch JAX or XLA_FLAGS).
 MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGURES,
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
-           "bench_online", "ppo_quality", "brax_compare")  # fmt: skip
+           "bench_online", "bench_scale", "ppo_quality", "brax_compare")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -211,6 +211,27 @@ def test_algorithms(runs, root):
     assert [e["scheme"] for e in payload["evaluation"]] == ["equal", "ppo_seed0", "sac_seed0",
                                                            "td3_seed0"]  # fmt: skip
     assert (root / "algorithms" / "algorithms.png").stat().st_size > 0
+
+
+def test_growth_exponent_is_the_log_log_slope_from_k4():
+    from experiments.bench_scale import growth_exponent
+
+    sizes = [1, 2, 4, 8, 16]
+    assert growth_exponent(sizes, [9.0, 9.0, 1.0, 4.0, 16.0]) == pytest.approx(2.0)
+    assert growth_exponent([1, 2, 4], [1.0, 2.0, 3.0]) is None  # one point from K = 4
+
+
+@pytest.mark.slow
+def test_bench_scale_runs(tmp_path):
+    payload = importlib.import_module("experiments.bench_scale").main(
+        ["--sensors", "1", "4", "8", "--square", "4", "--schemes", "equal", "greedy",
+         "--envs", "2", "--step-envs", "4", "--repeats", "1", "--out", str(tmp_path)]
+    )  # fmt: skip
+    rows = payload["rows"]
+    assert {r["series"] for r in rows} == {"equal", "greedy", "step@1", "step@4"}
+    assert all(r["us_per_env_cycle"] > 0 for r in rows)
+    assert payload["exponents"]["n=4/greedy"] is not None
+    assert (tmp_path / "bench_scale.png").stat().st_size > 0
 
 
 @pytest.mark.slow
