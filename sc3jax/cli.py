@@ -367,6 +367,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             int(v) if isinstance(v, float) and v.is_integer() else v for v in axes["scenario_seed"]
         )
     overrides = {"B_max": args.b_max} if args.b_max is not None else {}
+    for name in ("num_sensors", "num_states"):  # sizes of the built-in base scenario
+        if getattr(args, name) is not None:
+            if args.scenario:
+                raise ValueError("--num-sensors/--num-states: size the built-in scenario; a "
+                                 "--scenario file fixes its own sizes")  # fmt: skip
+            overrides[name] = getattr(args, name)
     grid = sweep.Grid(axes=axes, system=spec.get("system", args.system),
                       scenario_seed=int(spec.get("scenario_seed", args.scenario_seed)),
                       overrides={**spec.get("overrides", {}), **overrides},

@@ -194,6 +194,14 @@ CASES: list[tuple[str, str, Argv, str]] = [
     ),
     (
         "file",
+        "sweep-scenario-and-num-states",
+        lambda t: _sweep(
+            "--grid", "B_max=2e4", "--num-states", "8", "--scenario", _scenario_with()(t)
+        )(t),
+        "--num-sensors/--num-states",
+    ),
+    (
+        "file",
         "grid-file-missing",
         lambda t: _sweep("--grid-file", str(t / "no.toml"))(t),
         "grid file",

@@ -225,3 +225,9 @@ def test_result_json_is_strict_json():
     text = json_text(payload, indent=None)
     assert text == '{"a": null, "b": 1.5, "c": [1.0, null], "d": [1]}'
     json.loads(text, parse_constant=lambda token: pytest.fail(f"non-strict token {token}"))
+
+
+def test_grid_base_scenario_takes_the_sizes():
+    grid = Grid(axes={"B_max": (2e4,)}, overrides={"num_sensors": 6})
+    s = grid.scenario(grid.points()[0])
+    assert s.num_sensors == 6 and float(s.B_max) == 2e4
