@@ -41,8 +41,11 @@ def test_killed_sweep_leaves_valid_chunks_and_resumes(tmp_path):
     killed, clean = tmp_path / "killed", tmp_path / "clean"
     chunks = killed / "chunks"
     _kill_when([*argv, "--out", str(killed)], lambda: len(list(chunks.glob("chunk_*.json"))) >= 1)
-    for path in _final_files(killed):
-        assert set(json.loads(path.read_text())) >= {"fingerprint", "rows", "sha256"}, path
+    for path in _final_files(killed):  # the sweep may also have finished before the kill
+        if path.parent == chunks:
+            assert set(json.loads(path.read_text())) >= {"fingerprint", "rows", "sha256"}, path
+        elif path.suffix == ".json":
+            json.loads(path.read_text())
     assert subprocess.run([*argv, "--out", str(killed)], capture_output=True).returncode == 0
     assert subprocess.run([*argv, "--out", str(clean)], capture_output=True).returncode == 0
     assert (killed / "results.csv").read_text() == (clean / "results.csv").read_text()
