@@ -47,6 +47,11 @@ def _evaluate_scenario(**fields) -> Argv:
     return lambda tmp: ["evaluate", "--episodes", "4", "--scenario", _scenario_with(**fields)(tmp)]
 
 
+def _evaluate_file(content: str | bytes) -> Argv:
+    """`evaluate` on a scenario file holding `content` exactly."""
+    return lambda tmp: ["evaluate", "--scenario", _file("s.json", content)(tmp)]
+
+
 def _a_file(tmp: Path) -> Path:
     (tmp / "a_file").write_text("x")
     return tmp / "a_file"
@@ -145,37 +150,37 @@ CASES: list[tuple[str, str, Argv, str]] = [
     (
         "file",
         "scenario-not-utf8",
-        lambda t: ["evaluate", "--scenario", _file("s.json", b'{"B_max": "\xe9"}')(t)],
+        _evaluate_file(b'{"B_max": "\xe9"}'),
         "not UTF-8",
     ),
     (
         "file",
         "scenario-a-list",
-        lambda t: ["evaluate", "--scenario", _file("s.json", "[1, 2]")(t)],
+        _evaluate_file("[1, 2]"),
         "expected a JSON object",
     ),
     (
         "file",
         "scenario-a-number",
-        lambda t: ["evaluate", "--scenario", _file("s.json", "42")(t)],
+        _evaluate_file("42"),
         "expected a JSON object",
     ),
     (
         "file",
         "scenario-truncated",
-        lambda t: ["evaluate", "--scenario", _file("s.json", '{"B_max": 5')(t)],
+        _evaluate_file('{"B_max": 5'),
         "not valid JSON",
     ),
     (
         "file",
         "scenario-empty",
-        lambda t: ["evaluate", "--scenario", _file("s.json", "")(t)],
+        _evaluate_file(""),
         "not valid JSON",
     ),
     (
         "file",
         "scenario-trailing-comma",
-        lambda t: ["evaluate", "--scenario", _file("s.json", '{"B_max": 5e4,}')(t)],
+        _evaluate_file('{"B_max": 5e4,}'),
         "not valid JSON",
     ),
     ("file", "scenario-nan-token", _evaluate_scenario(B_max=float("nan")), "B_max"),
@@ -183,7 +188,7 @@ CASES: list[tuple[str, str, Argv, str]] = [
     (
         "file",
         "scenario-missing-keys",
-        lambda t: ["evaluate", "--scenario", _file("s.json", '{"B_max": 5e4}')(t)],
+        _evaluate_file('{"B_max": 5e4}'),
         "missing",
     ),
     (
