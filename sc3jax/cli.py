@@ -35,9 +35,7 @@ def _scenario(args: argparse.Namespace):
     if args.b_max is not None:
         overrides["B_max"] = args.b_max
     if args.scenario:
-        if args.num_sensors is not None or args.num_states is not None:
-            raise ValueError("--num-sensors/--num-states: size the built-in scenario; a "
-                             "--scenario file fixes its own sizes")  # fmt: skip
+        _no_sizes_with_a_file(args)
         scenario = Scenario.from_json(args.scenario)
         if overrides:
             data = {**scenario.to_dict(), **overrides}
@@ -46,6 +44,15 @@ def _scenario(args: argparse.Namespace):
     return paper_scenario(scenario_seed=args.scenario_seed, system=args.system,
                           num_sensors=args.num_sensors, num_states=args.num_states,
                           **overrides)  # fmt: skip
+
+
+def _no_sizes_with_a_file(args: argparse.Namespace) -> None:
+    """--num-sensors/--num-states size the built-in scenario only: a file has its own."""
+    if args.num_sensors is not None or args.num_states is not None:
+        raise ValueError(
+            "--num-sensors/--num-states: size the built-in scenario; a "
+            "--scenario file fixes its own sizes"
+        )
 
 
 def _unusable_dir(out: Path) -> str | None:
@@ -367,11 +374,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             int(v) if isinstance(v, float) and v.is_integer() else v for v in axes["scenario_seed"]
         )
     overrides = {"B_max": args.b_max} if args.b_max is not None else {}
+    if args.scenario:
+        _no_sizes_with_a_file(args)
     for name in ("num_sensors", "num_states"):  # sizes of the built-in base scenario
         if getattr(args, name) is not None:
-            if args.scenario:
-                raise ValueError("--num-sensors/--num-states: size the built-in scenario; a "
-                                 "--scenario file fixes its own sizes")  # fmt: skip
             overrides[name] = getattr(args, name)
     grid = sweep.Grid(axes=axes, system=spec.get("system", args.system),
                       scenario_seed=int(spec.get("scenario_seed", args.scenario_seed)),
