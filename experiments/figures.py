@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from experiments import budgets, plotting, setup, sweeps, tables
+from experiments import plotting, setup, sweeps, tables
 
 
 def khz(hz: float) -> float:
@@ -45,7 +45,7 @@ def _finish(
 ) -> dict[str, Any]:
     """Write CSV and JSON (sweep config, run info, base scenario); the run's config."""
     config = {**sweeps.sweep_config(result, spec),
-              **clock.info(args.quick, budgets.budget(args.quick))}  # fmt: skip
+              **clock.info(args.quick, sweeps.figure_budget(args, spec))}  # fmt: skip
     sweeps.write_outputs(setup.output_paths(out, name), name, result.rows, config,
                          spec.base_scenario())  # fmt: skip
     return config
@@ -76,7 +76,7 @@ def run_cost_figure(fig: CostFigure, argv: Sequence[str] | None = None) -> dict[
     result = sweeps.figure_sweep(args, out, spec)
     shown = [r for r in result.rows if r["scheme"] in spec.schemes]
     paths = setup.output_paths(out, fig.name)
-    b = budgets.budget(args.quick)
+    b = sweeps.figure_budget(args, spec)
     title = fig.title or f"{fig.description}\n({budget_note(b)})"
     plotting.plot_lines(shown, fig.x, "cost_mean", paths["png"], xlabel=fig.xlabel,
                         ylabel="average LQR cost per cycle", title=title,
@@ -119,7 +119,7 @@ def run_derived_figure(fig: DerivedFigure, argv: Sequence[str] | None = None) ->
     result = sweeps.figure_sweep(args, out, src.spec, reuse_from=src.name)
     shown = [r for r in result.rows if r["scheme"] in src.spec.schemes]
     paths = setup.output_paths(out, fig.name)
-    b = budgets.budget(args.quick)
+    b = sweeps.figure_budget(args, src.spec)
     fig.draw(shown, paths["png"], b)
     reused = f" (reused {result.sweep_dir})" if result.reused else ""
     print(f"{fig.description}: mean per cycle over {b['episodes']} episodes{reused}")
@@ -159,7 +159,7 @@ def run_share_figure(fig: ShareFigure, argv: Sequence[str] | None = None) -> dic
     tables.add_seed_ci(rows, list(result.grid.axes), "share_0")
     shown = [r for r in rows if r["scheme"] == "drl"]
     paths = setup.output_paths(out, fig.name)
-    b = budgets.budget(args.quick)
+    b = sweeps.figure_budget(args, spec)
     reference = None if fig.reference_x is None else (fig.reference_x, fig.reference_label)
     plotting.plot_shares(
         shown, paths["png"], x=fig.x, group=fig.group, labels=fig.labels,

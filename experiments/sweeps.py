@@ -21,7 +21,6 @@ import dataclasses
 import hashlib
 import json
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +44,8 @@ class SweepSpec:
     system: str = "paper"
     overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
     schemes: tuple[str, ...] = COST_SCHEMES
+    #: Evaluation episodes per point in full mode (None: the budget's 1000).
+    episodes: int | None = None
 
     def grid(self, quick: bool) -> Grid:
         return Grid(axes=dict(self.quick if quick else self.axes), system=self.system,
@@ -54,8 +55,22 @@ class SweepSpec:
         return paper_scenario(system=self.system, **self.overrides)
 
 
+def _episodes(text: str) -> int:
+    value = int(text)
+    if not 1 <= value <= MAX_EPISODES:
+        raise argparse.ArgumentTypeError(f"must be in [1, {MAX_EPISODES}], got {value}")
+    return value
+
+
+#: Most evaluation episodes per point that `--episodes` accepts.
+MAX_EPISODES = 1_000_000
+
+
 def add_spec_args(p: argparse.ArgumentParser) -> None:
-    """`--schemes` and `--values`: explore a figure's range (e.g. baselines only)."""
+    """`--schemes`, `--values` and `--episodes`: explore a figure's range (e.g. baselines
+    only) or its evaluation budget."""
+    p.add_argument("--episodes", type=_episodes, default=None,
+                   help="evaluation episodes per point (default: the figure's)")  # fmt: skip
     p.add_argument("--schemes", nargs="+", default=None, metavar="NAME",
                    help="schemes to run (default: the figure's)")  # fmt: skip
     p.add_argument(
@@ -80,9 +95,18 @@ def spec_from_args(spec: SweepSpec, args: argparse.Namespace, x: str) -> SweepSp
     return spec
 
 
-def settings(args: argparse.Namespace, schemes: Sequence[str]) -> dict[str, Any]:
-    """The DRL config (key "ppo", None without drl), seeds, evaluation and chunking."""
+def figure_budget(args: argparse.Namespace, spec: SweepSpec) -> dict[str, Any]:
+    """`budgets.budget` of the mode, with the evaluation episodes of `--episodes`, else
+    (full mode) of the spec."""
     b = budgets.budget(args.quick)
+    episodes = getattr(args, "episodes", None) or (None if args.quick else spec.episodes)
+    return {**b, "episodes": episodes} if episodes else b
+
+
+def settings(args: argparse.Namespace, spec: SweepSpec) -> dict[str, Any]:
+    """The DRL config (key "ppo", None without drl), seeds, evaluation and chunking."""
+    schemes = spec.schemes
+    b = figure_budget(args, spec)
     chunk = args.chunk_size or b["chunk_size"]
     ppo = budgets.ppo_config(args.quick)
     return {"ppo": dataclasses.asdict(ppo) if "drl" in schemes else None,
@@ -116,10 +140,10 @@ def figure_sweep(
     settings' chunk directory of that figure beside `out` (``out.parent/<reuse_from>``) is
     used when it exists, so e.g. state_input_cost reads cost_vs_bmax's finished sweep.
     """
-    b = budgets.budget(args.quick)
+    b = figure_budget(args, spec)
     schemes = tuple(spec.schemes)
     grid = spec.grid(args.quick)
-    chosen = settings(args, schemes)
+    chosen = settings(args, spec)
     sub = Path("sweep") / settings_hash({"grid": grid.to_dict(), "schemes": list(schemes),
                                          **chosen})  # fmt: skip
     sweep_dir, reused = out / sub, False

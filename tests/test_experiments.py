@@ -111,6 +111,22 @@ def test_parse_args_takes_argv():
     assert args.quick and args.out == "somewhere" and args.seed == 3
 
 
+def test_figure_budget_takes_the_spec_then_the_flag_episodes():
+    spec = sweeps.SweepSpec(axes={"B_max": (1e4,)}, quick={"B_max": (1e4,)}, episodes=300)
+
+    def episodes(*argv: str) -> int:
+        args = setup.parse_args("x", list(argv), sweeps.add_spec_args)
+        return sweeps.figure_budget(args, spec)["episodes"]
+
+    assert episodes() == 300
+    assert episodes("--quick") == budgets.budget(True)["episodes"]  # quick keeps its budget
+    assert episodes("--episodes", "7") == episodes("--quick", "--episodes", "7") == 7
+    assert sweeps.figure_budget(setup.parse_args("x", []), sweeps.SweepSpec({}, {}))[
+        "episodes"] == budgets.budget(False)["episodes"]  # fmt: skip
+    with pytest.raises(SystemExit):
+        episodes("--episodes", "0")
+
+
 def test_t_ci95():
     assert tables.t_ci95([1.0]) == 0.0
     assert tables.t_ci95([1.0, 3.0]) == pytest.approx(12.706 * math.sqrt(2) / math.sqrt(2))
