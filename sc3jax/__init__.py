@@ -7,13 +7,21 @@ wrappers, reward) → `schemes` → `agents` → `evaluation` → `deploy` → `
 (`from sc3jax import agents` does).
 """
 
+from importlib import metadata as _metadata
+
 from sc3jax import schemes
 from sc3jax.configure import configure_cpu
 from sc3jax.evaluation.evaluate import evaluate
 from sc3jax.loop import channel, control, env, wrappers
 from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario
 
+try:
+    __version__ = _metadata.version("sc3jax")
+except _metadata.PackageNotFoundError:  # imported from a source tree that is not installed
+    __version__ = "0+unknown"
+
 __all__ = [
+    "__version__",
     "Scenario",
     "channel",
     "configure_cpu",

@@ -17,6 +17,9 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn
 
+import jax
+
+import sc3jax
 from sc3jax import agents
 from sc3jax.configure import configure_cpu
 from sc3jax.evaluation import sweep
@@ -499,6 +502,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="sc3jax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    parser.add_argument("--version", action="version",
+                        version=f"sc3jax {sc3jax.__version__} (jax {jax.__version__})")  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
     schemes = list(scheme_names())
 
