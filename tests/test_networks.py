@@ -97,6 +97,33 @@ def test_orthogonal_init_gains_and_zero_biases(network):
     assert np.abs(p["actor"]["out"]["kernel"]).max() < 0.01
 
 
+@pytest.mark.parametrize("shape", [(4, 64), (64, 64), (64, 1), (10, 64), (192, 64), (3, 2)])
+def test_orthogonal_matches_jax_initializer(shape):
+    """Same key, same matrix as jax.nn.initializers.orthogonal (unique QR with diag R > 0),
+    and orthonormal columns (rows, for a wide kernel) to float32 rounding."""
+    for seed, gain in ((0, 1.0), (1, np.sqrt(2.0)), (2, 0.01)):
+        key = jax.random.key(seed)
+        ours = jax.jit(lambda k, g=gain: networks.orthogonal(g)(k, shape))(key)
+        ref = jax.nn.initializers.orthogonal(gain)(key, shape)
+        np.testing.assert_allclose(ours / gain, ref / gain, atol=1e-5)
+        W = np.asarray(ours, np.float64) / gain
+        gram = W.T @ W if shape[0] >= shape[1] else W @ W.T
+        np.testing.assert_allclose(gram, np.eye(min(shape)), atol=1e-5)
+
+
+def test_orthogonal_runs_vmapped_over_many_layers():
+    """A vmapped program with several initialisations at once (as `train_many` runs):
+    the shape of the jaxlib 0.10 LAPACK-QR deadlock that `networks.orthogonal` avoids."""
+    keys = jax.random.split(jax.random.key(0), 2)
+    init = jax.jit(jax.vmap(lambda k: [networks.orthogonal(1.0)(kk, (64, 64))
+                                       for kk in jax.random.split(k, 12)]))  # fmt: skip
+    layers = init(keys)
+    assert len(layers) == 12 and layers[0].shape == (2, 64, 64)
+    assert not np.allclose(layers[0][0], layers[0][1])
+    with pytest.raises(ValueError, match="2-D"):
+        networks.orthogonal(1.0)(keys[0], (4, 4, 4))
+
+
 def test_initial_policy_is_near_equal_split():
     """Policy head gain 0.01: the initial mean action is ≈ 0, i.e. ≈ equal allocation."""
     params = init_params(jax.random.key(0), "three_path", SIZES, K)

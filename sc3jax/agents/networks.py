@@ -32,7 +32,7 @@ Leading batch axes of the observation are kept (mean (..., K), value (...)).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import flax.linen as nn
@@ -51,11 +51,57 @@ POLICY_GAIN = 0.01
 VALUE_GAIN = 1.0
 
 
+def orthogonal(gain: float) -> Callable[..., Array]:
+    """`jax.nn.initializers.orthogonal(gain)` for 2-D kernels, the same matrix up to
+    rounding (the Q of the QR decomposition of the same normal draw, R's diagonal made
+    positive, is unique), from a Householder QR in plain jnp ops (`_householder_q`).
+
+    Written here because jaxlib 0.10's batched LAPACK QR (`orgqr`, which jax's
+    initializer calls) deadlocks on CPU when several run at once inside one vmapped
+    program, as the layers of `train_many`'s agents do (seen with 2 seeds on 2 cores).
+    """
+
+    def init(key: Array, shape: Sequence[int], dtype: Any = jnp.float32) -> Array:
+        if len(shape) != 2:
+            raise ValueError(f"orthogonal: a 2-D kernel shape is needed, got {tuple(shape)}")
+        rows, cols = shape
+        z = jax.random.normal(key, (max(rows, cols), min(rows, cols)), dtype)
+        q = _householder_q(z)
+        return jnp.asarray(gain, dtype) * (q.T if rows < cols else q)
+
+    return init
+
+
+def _householder_q(z: Array) -> Array:
+    """Q (p, q) of z = Q R (p ≥ q) with diag(R) > 0, by q Householder reflections
+    H_j = I − 2 v_j v_jᵀ (Golub & Van Loan, Alg. 5.2.1), then Q = H_0 ⋯ H_{q−1} [I; 0]."""
+    p, q = z.shape
+    rows = jnp.arange(p)
+
+    def reflect(j: Array, carry: tuple[Array, Array]) -> tuple[Array, Array]:
+        R, V = carry
+        x = jnp.where(rows >= j, R[:, j], 0.0)
+        x_j = x[j]
+        alpha = -jnp.where(x_j >= 0, 1.0, -1.0) * jnp.linalg.norm(x)  # R_jj, no cancellation
+        v = x - alpha * (rows == j)
+        v = v / jnp.maximum(jnp.linalg.norm(v), jnp.finfo(z.dtype).tiny)
+        return R - 2.0 * jnp.outer(v, v @ R), V.at[:, j].set(v)
+
+    R, V = jax.lax.fori_loop(0, q, reflect, (z, jnp.zeros_like(z)))
+
+    def apply(i: Array, Q: Array) -> Array:
+        v = V[:, q - 1 - i]
+        return Q - 2.0 * jnp.outer(v, v @ Q)
+
+    Q = jax.lax.fori_loop(0, q, apply, jnp.eye(p, q, dtype=z.dtype))
+    return Q * jnp.where(jnp.diagonal(R) >= 0, 1.0, -1.0)[None, :]
+
+
 def dense(features: int, gain: float, name: str | None = None) -> nn.Dense:
     """Dense layer with orthogonal(gain) kernel and zero bias (SB3 `ortho_init`)."""
     return nn.Dense(
         features,
-        kernel_init=nn.initializers.orthogonal(gain),
+        kernel_init=orthogonal(gain),
         bias_init=nn.initializers.zeros,
         name=name,
     )
