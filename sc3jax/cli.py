@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -193,7 +195,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_metrics_csv(path: Path, metrics: dict) -> None:
+def _write_metrics_csv(path: Path, metrics: dict, curve: list[dict]) -> None:
+    """One row per seed and record; `eval_cost` is the periodic evaluation's cost of that
+    seed where one ran after that record (empty elsewhere)."""
     import csv
 
     import numpy as np
@@ -201,15 +205,19 @@ def _write_metrics_csv(path: Path, metrics: dict) -> None:
     names = sorted(metrics)
     arrays = {k: np.asarray(v) for k, v in metrics.items()}
     seeds, updates = arrays[names[0]].shape
+    evaluated = {point["records"]: point["eval_cost_seeds"] for point in curve}
     with atomic_target(path) as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(["seed", "update", *names])
+        writer.writerow(["seed", "update", *names, "eval_cost"])
         for i in range(seeds):
             for u in range(updates):
-                writer.writerow([i, u + 1, *(float(arrays[k][i, u]) for k in names)])
+                eval_cost = evaluated[u + 1][i] if u + 1 in evaluated else ""
+                writer.writerow([i, u + 1, *(float(arrays[k][i, u]) for k in names), eval_cost])
 
 
-def _plot_learning_curve(path: Path, metrics: dict, baselines: list, algo: str) -> None:
+def _plot_learning_curve(
+    path: Path, metrics: dict, baselines: list, algo: str, curve: list[dict]
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -221,6 +229,9 @@ def _plot_learning_curve(path: Path, metrics: dict, baselines: list, algo: str) 
     fig, ax = plt.subplots(figsize=(6, 4))
     for i in range(cost.shape[0]):
         ax.plot(steps[i], cost[i], lw=1.2, label=f"{algo} seed {i} (training rollouts)")
+    if curve:
+        ax.plot([p["env_steps"] for p in curve], [p["eval_cost"] for p in curve], "k.-",
+                lw=1.2, label=f"{algo} evaluation (deterministic, mean over seeds)")  # fmt: skip
     for r in baselines:
         ax.axhline(r.cost_mean, ls="--", lw=0.9, color="gray")
         ax.text(steps.max(), r.cost_mean, f" {r.scheme}", va="center", fontsize=7)
@@ -248,9 +259,64 @@ def _agent_config(args: argparse.Namespace) -> Any:
             flag = "--" + name.replace("_", "-")
             raise ValueError(f"{flag}: not a setting of agent {spec.name!r} (--algo); "
                              f"its settings are {sorted(fields)}")  # fmt: skip
-    if "progress_every" in fields and "progress_every" not in given:
-        given["progress_every"] = 0 if getattr(args, "quiet", True) else 1
     return agents.make_config(args.algo, args.preset, **given)
+
+
+#: The run settings `train --resume DIR` reads back (the original command line).
+RUN_FILE = "run.json"
+#: What a train run writes in --out (removed first by --overwrite, so no old checkpoint
+#: or event file is mistaken for the new run's).
+TRAIN_OUTPUTS = ("checkpoints", "tensorboard", "best", "best.new", "best.old", "checkpoint",
+                 "metrics.csv", "learning_curve.png", "evaluation.json", RUN_FILE)  # fmt: skip
+
+
+def _resumed_args(args: argparse.Namespace) -> argparse.Namespace:
+    """`train --resume DIR`: the run's own command line from DIR/run.json (every setting
+    comes from there, so any other flag given beside --resume is refused)."""
+    given = [a for a in args.argv if a.startswith("--") and a.split("=")[0] not in
+             ("--resume", "--quiet")]  # fmt: skip
+    if given:
+        raise ValueError(f"--resume: takes every setting from the run; drop {given[0]}")
+    path = Path(args.resume) / RUN_FILE
+    try:
+        saved = json.loads(path.read_text())
+        argv = saved["argv"]
+        if not (isinstance(argv, list) and all(isinstance(a, str) for a in argv)):
+            raise TypeError
+    except FileNotFoundError:
+        raise ValueError(f"--resume {args.resume}: no {RUN_FILE} (not a train run)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+        raise ValueError(f"--resume {args.resume}: {RUN_FILE} is not a train run file") from None
+    resumed = build_parser().parse_args(argv)
+    resumed.out, resumed.resume, resumed.argv = args.resume, args.resume, argv
+    resumed.quiet = resumed.quiet or args.quiet
+    return resumed
+
+
+def _segment_plan(args: argparse.Namespace) -> Any:
+    from sc3jax.evaluation.trainer import SegmentPlan
+
+    for flag, value in (("--checkpoint-every", args.checkpoint_every),
+                        ("--eval-episodes", args.eval_episodes)):  # fmt: skip
+        if not 0 <= value <= 10**9:
+            raise ValueError(f"{flag}: must be an integer in [0, 1e9], got {value}")
+    return SegmentPlan(checkpoint_every=args.checkpoint_every,
+                       eval_episodes=args.eval_episodes, eval_seed=args.eval_seed,
+                       tensorboard=args.tensorboard)  # fmt: skip
+
+
+def _fresh_run_dir(args: argparse.Namespace) -> Path:
+    """--out, checked (`_out_dir`); with --overwrite the earlier run's outputs go first."""
+    out = _out_dir(args.out, args.overwrite)
+    for name in TRAIN_OUTPUTS:
+        target = out / name
+        if target.is_dir():
+            shutil.rmtree(target)
+        elif target.exists():
+            target.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / RUN_FILE, json_text({"argv": args.argv, "versions": versions()}))
+    return out
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -259,8 +325,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     from sc3jax.agents import checkpoint
     from sc3jax.evaluation import evaluate, format_table, pooled
     from sc3jax.evaluation.evaluate import check_episodes
+    from sc3jax.evaluation.trainer import train_in_segments
     from sc3jax.schemes import get_scheme
 
+    resume = args.resume is not None
+    if resume:
+        args = _resumed_args(args)
     args.baselines = _scheme_list(args.baselines)
     for name in args.baselines:
         get_scheme(name)
@@ -269,19 +339,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = _agent_config(args)
     scenario = _scenario(args)
     check_episodes(args.episodes, scenario)
+    plan = _segment_plan(args)
     seed_names = [f"drl_seed{i}" for i in range(args.seeds)]
     args.paired_vs = _paired_name(args.paired_vs, ["drl", *seed_names, *args.baselines])
-    out = _out_dir(args.out, args.overwrite)
+    out = Path(args.out) if resume else _fresh_run_dir(args)
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)
     start = time.perf_counter()
-    states, metrics = agents.train_many(keys, scenario, config)
-    jax.block_until_ready(states)
+    run = train_in_segments(out, keys, scenario, config, plan, resume=resume,
+                            progress=None if args.quiet else print)  # fmt: skip
+    states, metrics = run.states, run.metrics
     train_seconds = time.perf_counter() - start
+    resumed = f", resumed after {run.resumed_from} records" if resume else ""
     print(f"trained {args.seeds} {args.algo} agent(s), {config.total_steps} steps each, in "
-          f"{train_seconds:.1f} s (compile included)")  # fmt: skip
+          f"{train_seconds:.1f} s (compile included{resumed})")  # fmt: skip
     checkpoint.save(out / "checkpoint", states, config, scenario)
-    metrics = jax.device_get(metrics)
-    _write_metrics_csv(out / "metrics.csv", metrics)
+    _write_metrics_csv(out / "metrics.csv", metrics, run.curve)
 
     eval_key = jax.random.PRNGKey(args.eval_seed)
     trained = tuple(agents.as_scheme(agents.select_agent(states, i), config, name)
@@ -291,7 +363,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     baselines = [evaluate(scenario, _with_agents(n, trained), eval_key, episodes=args.episodes,
                           name=n) for n in args.baselines]  # fmt: skip
     results = [pooled("drl", seeds), *seeds, *baselines]
-    _plot_learning_curve(out / "learning_curve.png", metrics, baselines, args.algo)
+    _plot_learning_curve(out / "learning_curve.png", metrics, baselines, args.algo, run.curve)
     title = (f"{args.algo} ({args.preset}), B_max = {float(scenario.B_max) / 1e3:g} kHz, "
              f"{args.episodes} evaluation episodes x {scenario.horizon} cycles "
              f"(eval seed {args.eval_seed})")  # fmt: skip
@@ -302,10 +374,17 @@ def cmd_train(args: argparse.Namespace) -> int:
                   "seeds": args.seeds, "seed": args.seed,
                   "eval_seed": args.eval_seed, "episodes": args.episodes,
                   "train_seconds": train_seconds, "scenario_file": args.scenario,
+                  "checkpoint_every": plan.segment_length(agents.spec_of(config).num_records(
+                      config)), "eval_episodes": plan.eval_episodes,
+                  "best_records": run.best_records, "resumed_from": run.resumed_from,
                   "system": args.system, "scenario_seed": args.scenario_seed,
                   "paired_vs": reference.scheme if reference else None}  # fmt: skip
     _write_json(str(out / "evaluation.json"), run_config, scenario, results, reference)
-    print(f"wrote {out}/: checkpoint/, metrics.csv, learning_curve.png, evaluation.json")
+    best = "best/, " if run.best_records is not None else ""
+    print(
+        f"wrote {out}/: checkpoint/, {best}checkpoints/, tensorboard/, metrics.csv, "
+        "learning_curve.png, evaluation.json"
+    )
     return 0
 
 
@@ -530,6 +609,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_paired_arg(tr)
     tr.add_argument("--out", default="runs/train", metavar="DIR", help="default: %(default)s")
     _add_overwrite_arg(tr)
+    tr.add_argument("--resume", metavar="DIR",
+                    help="continue the killed or stopped train run in DIR from its last "
+                         "saved segment (every setting comes from DIR/run.json)")  # fmt: skip
+    tr.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+                    help="records (PPO updates, off-policy logging cycles) per segment: a "
+                         "checkpoint and an evaluation after each (default: 0 = a tenth "
+                         "of the run)")  # fmt: skip
+    tr.add_argument("--eval-episodes", type=int, default=100, metavar="E",
+                    help="episodes of the periodic evaluation on fixed draws (eval seed) "
+                         "that picks best/ (0: none; default: %(default)s)")  # fmt: skip
+    tr.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=True,
+                    help="TensorBoard event files in DIR/tensorboard (default: on)")  # fmt: skip
     _add_agent_args(tr)
     tr.set_defaults(func=cmd_train)
 
@@ -579,6 +670,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as done:  # --help (0) or a one-line usage error (2, `_Parser`)
         return done.code if isinstance(done.code, int) else 2
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         _check_seeds(args)
         return args.func(args)

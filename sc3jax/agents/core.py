@@ -144,6 +144,64 @@ def compiled_train(
     return jax.jit(jax.vmap(fn) if batched else fn, compiler_options=dict(options) or None)
 
 
+Step = Callable[[Any, Scenario], tuple[Any, dict[str, Array]]]
+
+
+def scan_records(step: Step, state: Any, scenario: Scenario, length: int) -> tuple[Any, dict]:
+    """`length` records (PPO updates, off-policy logging cycles) of `step` as one
+    `lax.scan`: (state after them, metrics with a leading (length,) axis)."""
+    return jax.lax.scan(lambda s, _: step(s, scenario), state, None, length=length)
+
+
+def scanned_train(
+    init_state: Callable[[Array, Scenario, Any], Any],
+    make_step: Callable[[Any], Step],
+    num_records: Callable[[Any], int],
+) -> Callable[[Any], Callable[[Array, Scenario], tuple[Any, dict]]]:
+    """An agent's `make_train`: config -> ``train(key, scenario)`` = a fresh state, then
+    all `num_records(config)` records of `make_step(config)` in one scan (every agent's)."""
+
+    def make_train(config: Any) -> Callable[[Array, Scenario], tuple[Any, dict]]:
+        step, length = make_step(config), num_records(config)
+
+        def train(key: Array, scenario: Scenario) -> tuple[Any, dict[str, Array]]:
+            return scan_records(step, init_state(key, scenario, config), scenario, length)
+
+        return train
+
+    return make_train
+
+
+@functools.lru_cache(maxsize=32)
+def compiled_segment(
+    make_step: Callable[[Any], Step],
+    config: Any,
+    length: int,
+    batched: bool,
+    options: tuple[tuple[str, Any], ...],
+) -> Callable:
+    """Jitted ``segment(state, scenario, active) -> (state, metrics)``: `length` records,
+    of which the first `active` (a traced int, so every segment of a run shares one
+    program) run and the rest pass the state through with zero metrics; vmapped over
+    state and scenario when `batched` (`active` shared). Cached like `compiled_train`."""
+    step = make_step(config)
+
+    def segment(state: Any, scenario: Scenario, active: Array) -> tuple[Any, dict]:
+        def record(carry: tuple[Any, Array], _: None) -> tuple[tuple[Any, Array], dict]:
+            s, i = carry
+            shapes = jax.eval_shape(step, s, scenario)[1]
+            skip = lambda s: (s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))  # noqa: E731
+            s, m = jax.lax.cond(i < active, lambda s: step(s, scenario), skip, s)
+            return (s, i + 1), m
+
+        (state, _), metrics = jax.lax.scan(record, (state, jnp.zeros((), jnp.int32)), None,
+                                           length=length)  # fmt: skip
+        return state, metrics
+
+    fn = jax.vmap(segment, in_axes=(0, 0, None)) if batched else segment
+    return jax.jit(fn, compiler_options=dict(options) or None)
+
+
 def broadcast_scenarios(scenarios: Scenario, n: int) -> Scenario:
     """A stacked scenario with leading axis n: an unbatched one is shared by all n."""
     if scenarios.Phi.ndim == 2:

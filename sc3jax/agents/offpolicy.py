@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from sc3jax.agents.core import ConfigChecker, as_typed_key, masked_mean
+from sc3jax.agents.core import ConfigChecker, as_typed_key, masked_mean, scanned_train
 from sc3jax.agents.networks import (
     HIDDEN,
     POLICY_GAIN,
@@ -368,17 +368,15 @@ def env_step(
     return state, out
 
 
-def make_train(
+def make_step(
     config: OffPolicyConfig, algorithm: Algorithm
-) -> Callable[[Array, Scenario], tuple[OffPolicyState, dict]]:
-    """`train(key, scenario) -> (OffPolicyState, metrics)`; a pure function, to jit and vmap.
-
-    metrics: dict of (num_cycles,) arrays, one entry per `log_every` env steps:
-    cost (mean c_t over the cycle's training steps), expected_cost (mean tr(SV) +
+) -> Callable[[OffPolicyState, Scenario], tuple[OffPolicyState, dict]]:
+    """``step(state, scenario)``: one logging cycle of `log_every` env steps, one metrics
+    record: cost (mean c_t over the cycle's training steps), expected_cost (mean tr(SV) +
     tr(M P_t)), episode_return (mean Σ −c_t of the episodes that ended in the cycle,
     NaN if none), episode_length, episodes, the mean losses of the cycle's gradient
     steps (`algorithm.loss_names`; NaN before training starts), env_steps (after the
-    cycle).
+    cycle). `train` (`core.scanned_train`) runs `num_cycles` of them in one scan.
     """
 
     def cycle(state: OffPolicyState, scenario: Scenario) -> tuple[OffPolicyState, dict]:
@@ -402,11 +400,7 @@ def make_train(
         metrics["cost"] = metrics["cost"].astype(dtype)
         return state, metrics
 
-    def train(key: Array, scenario: Scenario) -> tuple[OffPolicyState, dict[str, Array]]:
-        state = init_state(key, scenario, config, algorithm)
-        return jax.lax.scan(lambda s, _: cycle(s, scenario), state, None, length=config.num_cycles)
-
-    return train
+    return cycle
 
 
 def register_algorithm(
@@ -414,13 +408,17 @@ def register_algorithm(
 ) -> AgentSpec:
     """Register an off-policy algorithm as an agent: its trainer and train-state template
     are this module's, its deterministic actor the algorithm's."""
+    init = functools.partial(init_state, algorithm=algorithm)
+    step = functools.partial(make_step, algorithm=algorithm)
     return register_agent(
         AgentSpec(
             name=algorithm.name,
             config_type=config_type,
             presets=presets,
-            make_train=functools.partial(make_train, algorithm=algorithm),
-            init_state=functools.partial(init_state, algorithm=algorithm),
+            make_train=scanned_train(init, step, lambda config: config.num_cycles),
+            init_state=init,
+            make_step=step,
+            num_records=lambda config: config.num_cycles,
             policy_params=lambda state: state.learner.actor_params,
             policy_action=algorithm.policy_action,
         )

@@ -35,8 +35,12 @@ class AgentSpec:
       name: registry name ("ppo", "sac", "td3"), also the checkpoint's agent tag.
       config_type: the agent's frozen config dataclass (its fields are CLI flags).
       presets: named field overrides of the config ("tuned", ...).
-      make_train: config -> pure ``train(key, scenario) -> (state, metrics)``.
+      make_train: config -> pure ``train(key, scenario) -> (state, metrics)``
+        (`core.scanned_train` of the three below, for every agent).
       init_state: (key, scenario, config) -> a fresh train state (checkpoint templates).
+      make_step: config -> pure ``step(state, scenario) -> (state, metrics)``, one
+        metrics record (a PPO update, an off-policy logging cycle).
+      num_records: config -> the records of a whole run.
       policy_params: train state -> the pytree the deterministic actor needs.
       policy_action: (policy_params, obs, config) -> deterministic action.
       action_type: config -> the action map's name ("allocation" or "scheduling").
@@ -47,6 +51,8 @@ class AgentSpec:
     presets: Mapping[str, Mapping[str, Any]]
     make_train: Callable[[Any], Callable[[Array, Scenario], tuple[Any, dict]]]
     init_state: Callable[[Array, Scenario, Any], Any]
+    make_step: Callable[[Any], Callable[[Any, Scenario], tuple[Any, dict]]]
+    num_records: Callable[[Any], int]
     policy_params: Callable[[Any], Any]
     policy_action: Callable[[Any, Observation, Any], Array]
     action_type: Callable[[Any], str] = lambda config: "allocation"  # noqa: E731

@@ -61,7 +61,7 @@ import optax
 from flax import struct
 
 from sc3jax.agents import networks
-from sc3jax.agents.core import as_typed_key, masked_mean, report_progress
+from sc3jax.agents.core import as_typed_key, masked_mean, report_progress, scanned_train
 from sc3jax.agents.distributions import bernoulli_log_prob, gaussian_log_prob
 from sc3jax.agents.normalization import RunningStats
 from sc3jax.agents.ppo.config import PPOConfig
@@ -294,24 +294,19 @@ def update_step(
     return state, metrics
 
 
-def make_train(config: PPOConfig) -> Callable[[Array, Scenario], tuple[TrainState, dict]]:
-    """`train(key, scenario) -> (TrainState, metrics)`: all `num_updates` updates as one
-    `lax.scan`; a pure function, to jit and vmap.
+def make_step(config: PPOConfig) -> Callable[[TrainState, Scenario], tuple[TrainState, dict]]:
+    """``step(state, scenario)``: one `update_step`, one metrics record (the agent's step)."""
+    return lambda state, scenario: update_step(state, scenario, config)
 
-    metrics: dict of (num_updates,) arrays, one entry per update:
-    episode_return (mean Σ −c_t of the episodes that ended in the update, NaN if
-    none), episode_length, episodes, cost (mean c_t over the rollout),
-    expected_cost (mean tr(SV) + tr(M P_t)), policy_loss, value_loss, entropy,
-    approx_kl, clip_fraction (means over all epochs × minibatches),
-    explained_variance (of the rollout values), env_steps (after the update).
-    """
 
-    def train(key: Array, scenario: Scenario) -> tuple[TrainState, dict[str, Array]]:
-        state = init_state(key, scenario, config)
-        body = lambda s, _: update_step(s, scenario, config)  # noqa: E731
-        return jax.lax.scan(body, state, None, length=config.num_updates)
-
-    return train
+#: `train(key, scenario) -> (TrainState, metrics)`: all `num_updates` updates as one
+#: `lax.scan`; a pure function, to jit and vmap. metrics: dict of (num_updates,) arrays,
+#: one entry per update: episode_return (mean Σ −c_t of the episodes that ended in the
+#: update, NaN if none), episode_length, episodes, cost (mean c_t over the rollout),
+#: expected_cost (mean tr(SV) + tr(M P_t)), policy_loss, value_loss, entropy, approx_kl,
+#: clip_fraction (means over all epochs × minibatches), explained_variance (of the
+#: rollout values), env_steps (after the update).
+make_train = scanned_train(init_state, make_step, lambda config: config.num_updates)
 
 
 def policy_action(

@@ -1,0 +1,261 @@
+"""Training in segments, for every registered agent: resumable checkpoints, TensorBoard
+logging, periodic deterministic evaluation and the best model (model §4, §5).
+
+`train_in_segments` runs a seed batch's records (PPO updates, off-policy logging
+cycles) in segments of `checkpoint_every` records, each one compiled scan
+(`core.compiled_segment`: one program for every segment of a run). Between segments, on
+the host:
+
+- the current policies are evaluated on a fixed set of common-random-number episodes
+  (`eval_episodes`, key `eval_seed`: the same draws every time), giving the evaluation
+  curve; the policies of the segment with the lowest mean evaluation cost (over seeds)
+  are kept in ``DIR/best/`` (the `agents.checkpoint` format);
+- every new record and evaluation goes to TensorBoard event files in
+  ``DIR/tensorboard/`` (tensorboardX);
+- the train state and the history (metrics, curve, best) are saved by orbax's
+  `CheckpointManager` in ``DIR/checkpoints/<records done>/`` (atomic, the last
+  `max_to_keep` kept).
+
+`resume=True` restores the latest saved segment and goes on: the segments are the same
+programs on the same restored state, so a run killed and resumed ends bit-identical to
+one that was not (tested by killing `sc3jax train` with SIGKILL).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from sc3jax.agents import checkpoint
+from sc3jax.agents.core import broadcast_scenarios, compiled_segment, options_key
+from sc3jax.agents.registry import as_scheme, select_agent, spec_of
+from sc3jax.evaluation.evaluate import evaluate
+from sc3jax.loop.scenario import Scenario
+
+Array = jax.Array
+
+#: Segments of a run when `checkpoint_every` is not given.
+DEFAULT_SEGMENTS = 10
+CHECKPOINTS, TENSORBOARD, BEST = "checkpoints", "tensorboard", "best"
+
+
+@dataclasses.dataclass(frozen=True)
+class SegmentPlan:
+    """How a run is cut and watched.
+
+    Attributes:
+      checkpoint_every: records per segment (0: `DEFAULT_SEGMENTS` segments).
+      eval_episodes: evaluation episodes after every segment (0: no evaluation, no best/).
+      eval_seed: seed of the evaluation's draws (fixed for the whole run).
+      max_to_keep: saved segments kept on disk.
+      tensorboard: write TensorBoard event files.
+    """
+
+    checkpoint_every: int = 0
+    eval_episodes: int = 100
+    eval_seed: int = 0
+    max_to_keep: int = 2
+    tensorboard: bool = True
+
+    def segment_length(self, num_records: int) -> int:
+        every = self.checkpoint_every or math.ceil(num_records / DEFAULT_SEGMENTS)
+        return max(1, min(every, num_records))
+
+
+@dataclasses.dataclass
+class SegmentedRun:
+    """What `train_in_segments` returns: the final seed-batched train states, the
+    per-record metrics (each (seeds, records)), the evaluation curve (one dict per
+    segment: records, env_steps, eval_cost (mean over seeds), eval_cost_seeds) and the
+    best segment's record count (None without evaluation)."""
+
+    states: Any
+    metrics: dict[str, np.ndarray]
+    curve: list[dict[str, Any]]
+    best_records: int | None
+    resumed_from: int  # records restored from a checkpoint (0: a fresh run)
+
+
+def _raw(state: Any) -> Any:
+    """The state with its typed PRNG key as raw key data (orbax stores plain arrays)."""
+    return state.replace(key=jax.random.key_data(state.key))
+
+
+def _typed(raw: Any) -> Any:
+    return raw.replace(key=jax.random.wrap_key_data(raw.key))
+
+
+def _manager(run_dir: Path, plan: SegmentPlan) -> Any:
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=plan.max_to_keep, create=True)
+    return ocp.CheckpointManager((run_dir / CHECKPOINTS).absolute(), options=options)
+
+
+def latest_segment(run_dir: str | Path) -> int | None:
+    """Records done in the latest saved segment of the run in `run_dir` (None: none)."""
+    if not (Path(run_dir) / CHECKPOINTS).is_dir():
+        return None
+    return _manager(Path(run_dir), SegmentPlan()).latest_step()
+
+
+def train_in_segments(
+    run_dir: str | Path,
+    keys: Array,
+    scenario: Scenario,
+    config: Any,
+    plan: SegmentPlan,
+    resume: bool = False,
+    progress: Callable[[str], None] | None = None,
+    compiler_options: dict | None = None,
+) -> SegmentedRun:
+    """Train len(keys) agents of `config` on `scenario`, segment by segment (module doc).
+
+    Args:
+      run_dir: the run's directory (checkpoints/, tensorboard/, best/ go there).
+      keys: (seeds,) training keys.
+      scenario: one unbatched scenario shared by the seeds.
+      config: any registered agent's config.
+      plan: segment length, evaluation and logging.
+      resume: continue from the latest saved segment in `run_dir` (a fresh run if none).
+      progress: called with a one-line progress report after every segment.
+      compiler_options: passed to XLA (e.g. `core.FAST_COMPILE`).
+
+    Returns:
+      The `SegmentedRun`.
+    """
+    import orbax.checkpoint as ocp
+
+    run_dir = Path(run_dir)
+    spec = spec_of(config)
+    total, seeds = spec.num_records(config), int(keys.shape[0])
+    length = plan.segment_length(total)
+    scenarios = broadcast_scenarios(scenario, seeds)
+    init = jax.jit(jax.vmap(lambda k, s: spec.init_state(k, s, config)))
+    segment = compiled_segment(spec.make_step, config, length, True,
+                               options_key(compiler_options))  # fmt: skip
+    manager = _manager(run_dir, plan)
+    state = init(keys, scenarios)
+    history: dict[str, Any] = {"records": 0, "metrics": {}, "curve": [], "best": None}
+    start = manager.latest_step() if resume else None
+    if start is not None:
+        items = ocp.args.Composite(state=ocp.args.StandardRestore(_raw(state)),
+                                   history=ocp.args.JsonRestore())  # fmt: skip
+        restored = manager.restore(start, args=items)
+        state, history = _typed(restored.state), dict(restored.history)
+    resumed_from = history["records"]
+    writer = _writer(run_dir) if plan.tensorboard else None
+    clock, clock_records = time.perf_counter(), history["records"]
+    while history["records"] < total:
+        active = min(length, total - history["records"])
+        state, metrics = segment(state, scenarios, np.int32(active))
+        new = {k: np.asarray(v)[:, :active] for k, v in jax.device_get(metrics).items()}
+        _append(history, new, active)
+        if plan.eval_episodes:
+            _evaluate_segment(run_dir, history, state, scenario, config, plan)
+        if writer is not None:
+            _log(writer, history, new)
+        items = ocp.args.Composite(state=ocp.args.StandardSave(_raw(state)),
+                                   history=ocp.args.JsonSave(history))  # fmt: skip
+        manager.save(history["records"], args=items)
+        manager.wait_until_finished()
+        if progress is not None:
+            rate = (history["records"] - clock_records) / max(time.perf_counter() - clock, 1e-9)
+            progress(_progress_line(history, total, rate, config))
+    manager.close()
+    if writer is not None:
+        writer.close()
+    metrics = {k: np.asarray(v) for k, v in history["metrics"].items()}
+    best = history["best"]["records"] if history["best"] else None
+    return SegmentedRun(state, metrics, history["curve"], best, resumed_from)
+
+
+def _append(history: dict[str, Any], new: dict[str, np.ndarray], active: int) -> None:
+    """Add a segment's metrics ((seeds, active) each) to the history, as JSON lists
+    (float32 values are exact as Python floats, so a restored history is bit-identical)."""
+    for name, values in new.items():
+        rows = history["metrics"].setdefault(name, [[] for _ in range(values.shape[0])])
+        for row, seed_values in zip(rows, values.tolist(), strict=True):
+            row.extend(seed_values)
+    history["records"] += active
+
+
+def _evaluate_segment(
+    run_dir: Path, history: dict[str, Any], state: Any, scenario: Scenario, config: Any,
+    plan: SegmentPlan,
+) -> None:  # fmt: skip
+    """Evaluate every seed's current policy on the run's fixed draws; keep the best."""
+    key = jax.random.PRNGKey(plan.eval_seed)
+    seeds = len(next(iter(history["metrics"].values())))
+    costs = [evaluate(scenario, as_scheme(select_agent(state, i), config), key,
+                      episodes=plan.eval_episodes).cost_mean for i in range(seeds)]  # fmt: skip
+    mean = float(np.mean(costs))
+    steps = int(np.max([row[-1] for row in history["metrics"]["env_steps"]]))
+    history["curve"].append({"records": history["records"], "env_steps": steps,
+                             "eval_cost": mean, "eval_cost_seeds": costs})  # fmt: skip
+    best = history["best"]
+    if math.isfinite(mean) and (best is None or mean < best["eval_cost"]):
+        history["best"] = {"records": history["records"], "eval_cost": mean}
+        _save_best(run_dir, state, config, scenario)
+
+
+def _save_best(run_dir: Path, state: Any, config: Any, scenario: Scenario) -> None:
+    """Write best/ via a fresh directory, then swap it in (a kill leaves one whole copy)."""
+    target, fresh, old = run_dir / BEST, run_dir / f"{BEST}.new", run_dir / f"{BEST}.old"
+    for leftover in (fresh, old):
+        shutil.rmtree(leftover, ignore_errors=True)
+    checkpoint.save(fresh, state, config, scenario)
+    if target.exists():
+        target.rename(old)
+    fresh.rename(target)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _writer(run_dir: Path) -> Any:
+    from tensorboardX import SummaryWriter
+
+    return SummaryWriter(str(run_dir / TENSORBOARD))
+
+
+def _log(writer: Any, history: dict[str, Any], new: dict[str, np.ndarray]) -> None:
+    """Every new record's metrics (mean over seeds, and per seed when several) at its
+    env-step count, and the segment's evaluation."""
+    steps = new["env_steps"].max(axis=0)
+    seeds = new["env_steps"].shape[0]
+    for name, values in new.items():
+        if name == "env_steps":
+            continue
+        for r, step in enumerate(steps.tolist()):
+            column = values[:, r].astype(np.float64)
+            writer.add_scalar(f"train/{name}", _nanmean(column), step)
+            for i in range(seeds if seeds > 1 else 0):
+                writer.add_scalar(f"train_seed{i}/{name}", float(column[i]), step)
+    if history["curve"] and history["curve"][-1]["records"] == history["records"]:
+        point = history["curve"][-1]
+        writer.add_scalar("eval/cost", point["eval_cost"], point["env_steps"])
+    writer.flush()
+
+
+def _nanmean(values: np.ndarray) -> float:
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
+
+
+def _progress_line(history: dict[str, Any], total: int, rate: float, config: Any) -> str:
+    done = history["records"]
+    steps = int(np.max([row[-1] for row in history["metrics"]["env_steps"]]))
+    per_record = steps / max(done, 1)
+    eta = (total - done) / rate if rate > 0 else float("nan")
+    text = (f"[{spec_of(config).name}] {steps}/{int(per_record * total)} env-steps  "
+            f"{rate * per_record:.0f} steps/s  ETA {eta:.0f} s")  # fmt: skip
+    if history["curve"]:
+        text += f"  eval cost {history['curve'][-1]['eval_cost']:.4g}"
+    return text
