@@ -5,6 +5,7 @@ import dataclasses
 import functools
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -405,3 +406,38 @@ def test_paper_setting_beats_equal_allocation_at_50khz():
     assert np.all(np.isfinite(m["cost"]))
     trained, rand, equal = np.asarray(_eval_costs(state.params, s, jax.random.key(5), config, 1000))
     assert trained < 0.85 * equal < rand, (trained, equal, rand)
+
+
+def test_hyperparameter_grid_compiles_once_and_equals_single_runs(small_scenario):
+    """3 learning rates × 2 seeds as traced leaves: one executable for this grid and for
+    another grid of the same fields, and each agent equals its own single run."""
+    rates = np.repeat([1e-4, 3e-4, 1e-3], 2)
+    keys = jax.random.split(jax.random.key(7), 2)[np.tile([0, 1], 3)]
+    grid = {"learning_rate": rates}
+    states, m = agents.train_many(keys, small_scenario, TINY, agents.FAST_COMPILE, grid)
+    opts = core.options_key(agents.FAST_COMPILE)
+    base = dataclasses.replace(TINY, learning_rate=ppo.PPOConfig.learning_rate)
+    fn = core.compiled_train(ppo.make_train, base, True, opts, ("learning_rate",))
+    assert fn._cache_size() == 1
+    agents.train_many(keys, small_scenario, TINY, agents.FAST_COMPILE,
+                      {"learning_rate": rates * 2})  # fmt: skip
+    assert fn._cache_size() == 1  # new values, same program
+    for i, rate in enumerate(rates):
+        single = dataclasses.replace(TINY, learning_rate=float(rate))
+        s1, m1 = agents.train(keys[i], small_scenario, single, agents.FAST_COMPILE)
+        for k in ("cost", "policy_loss", "value_loss"):
+            np.testing.assert_allclose(m[k][i], m1[k], rtol=2e-3, atol=1e-5, err_msg=f"{k} {i}")
+        chex.assert_trees_all_close(agents.select_agent(states, i).params, s1.params,
+                                    rtol=1e-3, atol=1e-5)  # fmt: skip
+    assert not np.allclose(m["value_loss"][0], m["value_loss"][2])  # the rates differ
+
+
+@pytest.mark.parametrize(
+    "grid, match",
+    [({"learning_rate": [1e-3, -1.0]}, "learning_rate"), ({"hidden": [64, 64]}, "traceable"),
+     ({"gamma": [0.9]}, "needs 2 values")],
+)  # fmt: skip
+def test_hyperparameter_grid_is_checked_first(small_scenario, grid, match):
+    keys = jax.random.split(jax.random.key(0), 2)
+    with pytest.raises(ValueError, match=match):
+        agents.train_many(keys, small_scenario, TINY, agents.FAST_COMPILE, grid)

@@ -8,6 +8,7 @@ An agent is a module that builds an `AgentSpec` (see `sc3jax.agents.registry`) w
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -40,6 +41,12 @@ def is_real(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
+def is_traced(value: Any) -> bool:
+    """A traced hyperparameter (`train_many`'s `hyperparameters`): checked on the host,
+    as concrete values, before tracing, so the config's checks skip it."""
+    return isinstance(value, jax.core.Tracer)
+
+
 class ConfigChecker:
     """Validation of a config dataclass's fields; every failure names `Type.field`, the
     allowed range and the value (one `ValueError`)."""
@@ -64,15 +71,19 @@ class ConfigChecker:
     def positive(self, names: Iterable[str]) -> None:
         for name in names:
             v = getattr(self.config, name)
-            self.require(is_real(v) and v > 0, name, "must be a finite number > 0")
+            if not is_traced(v):
+                self.require(is_real(v) and v > 0, name, "must be a finite number > 0")
 
     def non_negative(self, names: Iterable[str]) -> None:
         for name in names:
             v = getattr(self.config, name)
-            self.require(is_real(v) and v >= 0, name, "must be a finite number >= 0")
+            if not is_traced(v):
+                self.require(is_real(v) and v >= 0, name, "must be a finite number >= 0")
 
     def interval(self, name: str, low: float, high: float, closed_low: bool) -> None:
         v = getattr(self.config, name)
+        if is_traced(v):
+            return
         inside = is_real(v) and (low <= v if closed_low else low < v) and v <= high
         self.require(inside, name, f"must lie in {'[' if closed_low else '('}{low:g}, {high:g}]")
 
@@ -137,10 +148,21 @@ def compiled_train(
     config: Any,
     batched: bool,
     options: tuple[tuple[str, Any], ...],
+    traced: tuple[str, ...] = (),
 ) -> Callable:
     """`jax.jit` of `make_train(config)` (vmapped when `batched`), cached per arguments:
-    one compilation per config, batching and compiler options (and input shapes)."""
-    fn = make_train(config)
+    one compilation per config, batching and compiler options (and input shapes).
+
+    With `traced` field names, the function takes a third argument, a dict of those
+    fields' values (traced leaves: one program for every value, rejax-style), which
+    replace the config's before `make_train` builds the trainer.
+    """
+    if traced:
+
+        def fn(key: Array, scenario: Scenario, values: dict[str, Array]) -> Any:
+            return make_train(dataclasses.replace(config, **values))(key, scenario)
+    else:
+        fn = make_train(config)
     return jax.jit(jax.vmap(fn) if batched else fn, compiler_options=dict(options) or None)
 
 

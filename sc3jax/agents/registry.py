@@ -16,6 +16,8 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from sc3jax.agents.core import broadcast_scenarios, compiled_train, options_key
 from sc3jax.loop.env import Observation
@@ -44,6 +46,8 @@ class AgentSpec:
       policy_params: train state -> the pytree the deterministic actor needs.
       policy_action: (policy_params, obs, config) -> deterministic action.
       action_type: config -> the action map's name ("allocation" or "scheduling").
+      traceable: the config's float fields that may be traced (`train_many`'s
+        `hyperparameters`): used only in arithmetic, never in Python control flow.
     """
 
     name: str
@@ -56,6 +60,7 @@ class AgentSpec:
     policy_params: Callable[[Any], Any]
     policy_action: Callable[[Any, Observation, Any], Array]
     action_type: Callable[[Any], str] = lambda config: "allocation"  # noqa: E731
+    traceable: tuple[str, ...] = ()
 
 
 AGENTS: dict[str, AgentSpec] = {}
@@ -113,7 +118,11 @@ def train(
 
 
 def train_many(
-    keys: Array, scenarios: Scenario, config: Any, compiler_options: dict | None = None
+    keys: Array,
+    scenarios: Scenario,
+    config: Any,
+    compiler_options: dict | None = None,
+    hyperparameters: Mapping[str, Any] | None = None,
 ) -> tuple[Any, dict[str, Array]]:
     """Train len(keys) agents in one program: `jax.vmap` of `train` over the leading axis.
 
@@ -122,13 +131,48 @@ def train_many(
       scenarios: a `scenario.stack` of n scenarios, or one unbatched scenario shared by all.
       config: any registered agent's config.
       compiler_options: passed to XLA.
+      hyperparameters: {field: (n,) values} of the agent's `traceable` float fields
+        (learning rate, clip, γ, ...), one value per agent: traced, so a grid of
+        hyperparameters × seeds is one compilation; every value is checked as the
+        config checks it, first.
 
     Returns:
       (train states, metrics), each with the leading axis n.
     """
-    scenarios = broadcast_scenarios(scenarios, keys.shape[0])
-    fn = compiled_train(spec_of(config).make_train, config, True, options_key(compiler_options))
-    return fn(keys, scenarios)
+    n = keys.shape[0]
+    scenarios = broadcast_scenarios(scenarios, n)
+    spec = spec_of(config)
+    values = _checked_hyperparameters(spec, config, hyperparameters or {}, n)
+    base = dataclasses.replace(config, **{name: _field_default(config, name) for name in values})
+    fn = compiled_train(spec.make_train, base, True, options_key(compiler_options),
+                        tuple(sorted(values)))  # fmt: skip
+    dtype = scenarios.P1.dtype
+    return fn(keys, scenarios, {k: jnp.asarray(v, dtype) for k, v in values.items()}) if values \
+        else fn(keys, scenarios)  # fmt: skip
+
+
+def _field_default(config: Any, name: str) -> Any:
+    return {f.name: f.default for f in dataclasses.fields(config)}[name]
+
+
+def _checked_hyperparameters(
+    spec: AgentSpec, config: Any, hyperparameters: Mapping[str, Any], n: int
+) -> dict[str, np.ndarray]:
+    """The traced values as (n,) float64 arrays; names outside `spec.traceable`, a wrong
+    length or a value the config refuses raise a ValueError naming the field."""
+    out = {}
+    for name, given in hyperparameters.items():
+        if name not in spec.traceable:
+            raise ValueError(f"hyperparameters: {name!r} is not a traceable setting of agent "
+                             f"{spec.name!r}; those are {list(spec.traceable)}")  # fmt: skip
+        values = np.asarray(given, dtype=np.float64).reshape(-1)
+        if values.shape != (n,):
+            raise ValueError(f"hyperparameters: {name} needs {n} values (one per key), "
+                             f"got {np.shape(given)}")  # fmt: skip
+        for value in values.tolist():
+            dataclasses.replace(config, **{name: value})  # the config's own checks
+        out[name] = values
+    return out
 
 
 def make_actor(state: Any, config: Any) -> Callable[[Observation], Array]:

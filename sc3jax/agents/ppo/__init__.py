@@ -1,6 +1,6 @@
 """PPO, the paper's agent (model §4): config, losses and the trainer, registered as "ppo"."""
 
-from sc3jax.agents.ppo.config import ACTIONS, DEFAULT_PRESET, PRESETS, PPOConfig
+from sc3jax.agents.ppo.config import ACTIONS, DEFAULT_PRESET, PRESETS, TRACEABLE, PPOConfig
 from sc3jax.agents.ppo.losses import compute_gae, make_optimizer, ppo_loss
 from sc3jax.agents.ppo.train import (
     TrainState,
@@ -37,6 +37,7 @@ AGENT = register_agent(
         policy_params=_policy_params,
         policy_action=_policy_action,
         action_type=lambda config: config.action,
+        traceable=TRACEABLE,
     )
 )
 
@@ -46,6 +47,7 @@ __all__ = [
     "PRESETS",
     "AGENT",
     "PPOConfig",
+    "TRACEABLE",
     "TrainState",
     "Transition",
     "collect_rollout",

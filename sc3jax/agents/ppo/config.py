@@ -22,6 +22,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "tuned": {"reward": "expected", "reward_scale": 0.1, "normalize_obs": True},
 }
+#: The float fields that `train_many` can trace (one compilation for a grid of values):
+#: each enters only arithmetic (losses, GAE, optimiser, reward), never Python control flow.
+TRACEABLE = ("learning_rate", "clip", "ent_coef", "vf_coef", "gamma", "gae_lambda",
+             "reward_scale", "max_grad_norm")  # fmt: skip
 #: The preset `sc3jax train`, `sc3jax sweep` and `make run` use unless told otherwise.
 DEFAULT_PRESET = "tuned"
 
