@@ -156,7 +156,7 @@ def _scheme_list(values: list[str] | None) -> list[str]:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import jax
 
-    from sc3jax.evaluation import evaluate, format_table
+    from sc3jax.evaluation import evaluate, format_table, pooled
     from sc3jax.evaluation.evaluate import check_episodes
     from sc3jax.schemes import get_scheme
 
@@ -165,10 +165,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         get_scheme(name)
     scenario = _scenario(args)
     check_episodes(args.episodes, scenario)
-    args.paired_vs = _paired_name(args.paired_vs, args.schemes)
+    saved = _saved_agents(args.checkpoint or [], scenario)
+    rows = [r for name, seeds in saved.items()
+            for r in ([name] if len(seeds) > 1 else []) + [s.name for s in seeds]]  # fmt: skip
+    args.paired_vs = _paired_name(args.paired_vs, [*rows, *args.schemes])
     _out_file(args.out, args.overwrite)
     key = jax.random.PRNGKey(args.seed)
     results, start = [], time.perf_counter()
+    for name, seeds in saved.items():
+        per_seed = [evaluate(scenario, agent, key, episodes=args.episodes) for agent in seeds]
+        results += [pooled(name, per_seed), *per_seed] if len(per_seed) > 1 else per_seed
     for name in args.schemes:
         results.append(evaluate(scenario, name, key, episodes=args.episodes))
     elapsed = time.perf_counter() - start
@@ -183,6 +189,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         config = {
             "command": "evaluate",
             "schemes": list(args.schemes),
+            "checkpoints": list(args.checkpoint or []),
             "episodes": args.episodes,
             "seed": args.seed,
             "scenario_file": args.scenario,
@@ -193,6 +200,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         _write_json(args.out, config, scenario, results, reference)
         print(f"wrote {args.out}")
     return 0
+
+
+def _saved_agents(paths: list[str], scenario: Any) -> dict[str, list]:
+    """`--checkpoint DIR`s as named schemes: "drl" (several: "drl1", "drl2", ...), each a
+    list of one scheme per agent in the checkpoint (rows `<name>_seed<i>` for a seed
+    batch). Each is loaded and checked (hashes, shapes) and must fit the scenario's sizes."""
+    from sc3jax.agents import checkpoint
+
+    saved: dict[str, list] = {}
+    for i, path in enumerate(paths):
+        state, config, trained_on = checkpoint.load(path)
+        sizes = (trained_on.num_sensors, trained_on.num_states)
+        if sizes != (scenario.num_sensors, scenario.num_states):
+            raise ValueError(f"--checkpoint {path}: trained for {sizes[0]} sensors and "
+                             f"{sizes[1]} states, the scenario has {scenario.num_sensors} "
+                             f"and {scenario.num_states} (give --scenario {path}/scenario.json "
+                             "to evaluate on the training scenario)")  # fmt: skip
+        name = "drl" if len(paths) == 1 else f"drl{i + 1}"
+        count = agents.num_agents(state)
+        seeds = [agents.select_agent(state, j) for j in range(count)] if count else [state]
+        names = [f"{name}_seed{j}" for j in range(count)] if count > 1 else [name]
+        saved[name] = [agents.as_scheme(s, config, n) for s, n in zip(seeds, names, strict=True)]
+    return saved
 
 
 def _write_metrics_csv(path: Path, metrics: dict, curve: list[dict]) -> None:
@@ -592,6 +622,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=1000, help="default: %(default)s")
     ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: %(default)s)")
     ev.add_argument("--out", metavar="FILE.json", help="write results with config and scenario")
+    ev.add_argument("--checkpoint", action="append", metavar="DIR",
+                    help="a saved agent (train's DIR/checkpoint or DIR/best; any algorithm) "
+                         "evaluated first, on the same draws (repeatable)")  # fmt: skip
     _add_overwrite_arg(ev)
     _add_paired_arg(ev)
     ev.set_defaults(func=cmd_evaluate)

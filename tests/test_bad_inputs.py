@@ -360,6 +360,12 @@ CASES: list[tuple[str, str, Argv, str]] = [
         lambda t: ["train", "--resume", str(t), "--seeds", "2"],
         "--resume: takes every setting",
     ),
+    (
+        "path",
+        "evaluate-checkpoint-missing",
+        lambda t: ["evaluate", "--episodes", "4", "--checkpoint", str(t / "nope")],
+        "missing state.msgpack",
+    ),
     ("value", "seeds-zero", _train("--seeds", "0"), "--seeds"),
     ("value", "seeds-negative", _train("--seeds", "-1"), "--seeds"),
     ("value", "paired-vs-unknown", _evaluate("--paired-vs", "bogus"), "--paired-vs: 'bogus'"),

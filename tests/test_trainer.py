@@ -168,3 +168,23 @@ def test_train_killed_with_sigkill_then_resumed_equals_an_uninterrupted_run(tmp_
     assert (tmp_path / "killed" / "metrics.csv").read_bytes() == (
         tmp_path / "whole" / "metrics.csv"
     ).read_bytes()
+
+
+def test_evaluate_checkpoint_reproduces_the_curve_at_best(full_run, tmp_path, capsys):
+    """`sc3jax evaluate --checkpoint DIR/best --scenario DIR/best/scenario.json` on the
+    run's evaluation draws gives each seed's cost of the curve's best point."""
+    from sc3jax.cli import main
+
+    run_dir, run = full_run
+    best = run_dir / trainer.BEST
+    out = tmp_path / "e.json"
+    argv = ["evaluate", "--checkpoint", str(best), "--scenario", str(best / "scenario.json"),
+            "--episodes", str(PLAN.eval_episodes), "--seed", str(PLAN.eval_seed),
+            "--schemes", "equal", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert "drl_seed1" in capsys.readouterr().out
+    results = json.loads(out.read_text())["results"]
+    point = next(p for p in run.curve if p["records"] == run.best_records)
+    for i, cost in enumerate(point["eval_cost_seeds"]):
+        assert results[f"drl_seed{i}"]["cost_mean"] == pytest.approx(cost, rel=1e-6)
+    assert set(results) == {"drl", "drl_seed0", "drl_seed1", "equal"}
