@@ -497,6 +497,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                       base_file=args.scenario)  # fmt: skip
     schemes = list(spec.get("schemes", _scheme_list(args.schemes)))
     config = _agent_config(args) if "drl" in schemes else None
+    _check_agent_axes(grid, config)
     drl = sweep.drl_runner(config, seeds=args.seeds, episodes=args.episodes,
                            train_seed=args.seed) if config else None  # fmt: skip
     if args.chunk_size < 1:
@@ -518,6 +519,19 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     write_atomic(out / "sweep.json", json_text(payload))
     print(f"{len(rows)} rows in {elapsed:.1f} s -> {out / 'results.csv'}")
     return 0
+
+
+def _check_agent_axes(grid: Any, config: Any) -> None:
+    """Grid axes over agent hyperparameters need `drl` among the schemes, must be traceable
+    settings of --algo, and every value must be one the config accepts."""
+    from sc3jax.evaluation import sweep
+
+    names = [n for n in grid.axes if n in sweep.agent_axes()]
+    if names and config is None:
+        raise ValueError(f"--grid {names[0]}: an agent setting; add drl to --schemes")
+    for name in names:
+        points = [{name: value} for value in grid.axes[name]]
+        sweep.point_hyperparameters(points, len(points), 1, config)
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
@@ -659,7 +673,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="evaluate (and train) schemes over a scenario grid")
     _add_scenario_args(sw)
-    axes = [*sweep.AXES, *sweep.SCENARIO_AXES]
+    axes = [*sweep.AXES, *sweep.SCENARIO_AXES, *sweep.agent_axes()]
     sw.add_argument("--grid", action="append", nargs="+", default=[], metavar="NAME=V1,V2",
                     help="a grid axis (repeatable; values by commas or spaces); names: "
                          + ", ".join(axes))  # fmt: skip

@@ -366,6 +366,18 @@ CASES: list[tuple[str, str, Argv, str]] = [
         lambda t: ["evaluate", "--episodes", "4", "--checkpoint", str(t / "nope")],
         "missing state.msgpack",
     ),
+    (
+        "value",
+        "grid-agent-axis-without-drl",
+        _sweep("--grid", "clip=0.1", "--schemes", "equal"),
+        "add drl",
+    ),
+    (
+        "value",
+        "grid-learning-rate-negative",
+        _sweep("--grid", "learning_rate=-1", "--schemes", "drl"),
+        "learning_rate",
+    ),
     ("value", "seeds-zero", _train("--seeds", "0"), "--seeds"),
     ("value", "seeds-negative", _train("--seeds", "-1"), "--seeds"),
     ("value", "paired-vs-unknown", _evaluate("--paired-vs", "bogus"), "--paired-vs: 'bogus'"),

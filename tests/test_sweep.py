@@ -1,6 +1,7 @@
 """Sweep engine (sc3jax.evaluation.sweep, model §7): grid == single runs, one compilation per
 scheme for all chunks, fake multi-device == one device, resume, the drl runner."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -231,3 +232,38 @@ def test_grid_base_scenario_takes_the_sizes():
     grid = Grid(axes={"B_max": (2e4,)}, overrides={"num_sensors": 6})
     s = grid.scenario(grid.points()[0])
     assert s.num_sensors == 6 and float(s.B_max) == 2e4
+
+
+def test_agent_axes_leave_the_scenario_and_become_per_agent_values():
+    from sc3jax.agents import ppo
+    from sc3jax.evaluation.sweep import agent_axes, point_hyperparameters
+
+    assert set(ppo.TRACEABLE) <= set(agent_axes())
+    grid = Grid(axes={"B_max": (40e3,), "learning_rate": (1e-4, 1e-3, 3e-3)})
+    points = grid.points()
+    assert grid.scenario(points[0]).to_dict() == grid.scenario(points[2]).to_dict()
+    values = point_hyperparameters(points, 4, 2, ppo.PPOConfig())  # padded to 4, 2 seeds
+    np.testing.assert_allclose(values["learning_rate"],
+                               [1e-4, 1e-4, 1e-3, 1e-3, 3e-3, 3e-3, 3e-3, 3e-3])  # fmt: skip
+    with pytest.raises(ValueError, match="learning_rate"):
+        point_hyperparameters([{"learning_rate": 0.0}], 1, 1, ppo.PPOConfig())
+
+
+@pytest.mark.slow  # a 2-value learning-rate axis, then the two values as separate sweeps
+def test_learning_rate_axis_equals_separate_sweeps(tmp_path):
+    from sc3jax.agents import ppo
+
+    config = ppo.PPOConfig(total_steps=512, num_steps=256, minibatch_size=128, epochs=2)
+    kw = dict(episodes=16, chunk_size=2, progress=False)
+    rates = (1e-4, 3e-3)
+    grid = Grid(axes={"B_max": (40e3,), "learning_rate": rates})
+    rows = run_sweep(grid, ["drl"], tmp_path / "axis", drl=drl_runner(config, seeds=1,
+                     episodes=16), **kw)  # fmt: skip
+    by_rate = {r["learning_rate"]: r["cost_mean"] for r in rows if r["scheme"] == "drl"}
+    for rate in rates:
+        single = dataclasses.replace(config, learning_rate=rate)
+        alone = run_sweep(Grid(axes={"B_max": (40e3,)}), ["drl"], tmp_path / str(rate),
+                          drl=drl_runner(single, seeds=1, episodes=16), **kw)  # fmt: skip
+        cost = next(r["cost_mean"] for r in alone if r["scheme"] == "drl")
+        np.testing.assert_allclose(by_rate[rate], cost, rtol=2e-3)
+    assert by_rate[rates[0]] != by_rate[rates[1]]

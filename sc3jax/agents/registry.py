@@ -147,8 +147,9 @@ def train_many(
     fn = compiled_train(spec.make_train, base, True, options_key(compiler_options),
                         tuple(sorted(values)))  # fmt: skip
     dtype = scenarios.P1.dtype
-    return fn(keys, scenarios, {k: jnp.asarray(v, dtype) for k, v in values.items()}) if values \
-        else fn(keys, scenarios)  # fmt: skip
+    if not values:
+        return fn(keys, scenarios)
+    return fn(keys, scenarios, {k: jnp.asarray(v, dtype) for k, v in values.items()})
 
 
 def _field_default(config: Any, name: str) -> Any:
@@ -157,21 +158,21 @@ def _field_default(config: Any, name: str) -> Any:
 
 def _checked_hyperparameters(
     spec: AgentSpec, config: Any, hyperparameters: Mapping[str, Any], n: int
-) -> dict[str, np.ndarray]:
-    """The traced values as (n,) float64 arrays; names outside `spec.traceable`, a wrong
+) -> dict[str, Any]:
+    """The traced values, (n,) each; names outside `spec.traceable`, a wrong
     length or a value the config refuses raise a ValueError naming the field."""
     out = {}
     for name, given in hyperparameters.items():
         if name not in spec.traceable:
             raise ValueError(f"hyperparameters: {name!r} is not a traceable setting of agent "
                              f"{spec.name!r}; those are {list(spec.traceable)}")  # fmt: skip
-        values = np.asarray(given, dtype=np.float64).reshape(-1)
-        if values.shape != (n,):
+        if np.shape(given) != (n,):
             raise ValueError(f"hyperparameters: {name} needs {n} values (one per key), "
-                             f"got {np.shape(given)}")  # fmt: skip
-        for value in values.tolist():
-            dataclasses.replace(config, **{name: value})  # the config's own checks
-        out[name] = values
+                             f"got shape {np.shape(given)}")  # fmt: skip
+        if not isinstance(given, jax.core.Tracer):  # traced ones: checked by the caller
+            for value in np.asarray(given, dtype=np.float64).tolist():
+                dataclasses.replace(config, **{name: value})  # the config's own checks
+        out[name] = given
     return out
 
 

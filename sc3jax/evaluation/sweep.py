@@ -75,6 +75,13 @@ AXES: dict[str, Callable[[dict, Any], None]] = {
 SCENARIO_AXES = ("system", "scenario_seed")
 
 
+def agent_axes() -> tuple[str, ...]:
+    """Axes over the agents' traceable hyperparameters (learning_rate, clip, ...): they
+    leave the scenario alone and reach `drl_runner`, which trains every value of a chunk
+    in one program (`agents.train_many`'s `hyperparameters`)."""
+    return tuple(sorted({name for spec in agents.AGENTS.values() for name in spec.traceable}))
+
+
 def _check_axis_value(name: str, value: Any) -> None:
     """A grid value of the right kind (field axes: real numbers; system: a known system;
     scenario_seed: an integer ≥ 0), else a ValueError naming the axis."""
@@ -107,8 +114,8 @@ class Grid:
 
     def __post_init__(self) -> None:
         for name, values in self.axes.items():
-            if name not in AXES and name not in SCENARIO_AXES:
-                known = sorted([*AXES, *SCENARIO_AXES])
+            if name not in AXES and name not in SCENARIO_AXES and name not in agent_axes():
+                known = sorted([*AXES, *SCENARIO_AXES, *agent_axes()])
                 raise ValueError(f"grid axis: unknown axis {name!r}; known axes are {known}")
             if len(values) == 0:
                 raise ValueError(f"grid axis {name!r}: needs at least one value")
@@ -387,8 +394,10 @@ def _pool_seeds(metrics: dict[str, Array], points: int, seeds: int) -> dict[str,
 
 
 @functools.partial(jax.jit, static_argnames=("config", "episodes", "points", "seeds", "bounds"))
-def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, seeds, bounds=()):
-    states, curves = agents.train_many(keys, scenarios, config)
+def _train_and_evaluate(keys, scenarios, eval_key, hyperparameters, config, episodes, points,
+                        seeds, bounds=()):  # fmt: skip
+    states, curves = agents.train_many(keys, scenarios, config,
+                                       hyperparameters=hyperparameters)  # fmt: skip
 
     def metrics_of(state, scn):
         return episode_metrics(scn, agents.agent_scheme(state, config), eval_key, episodes)
@@ -416,6 +425,25 @@ def _train_and_evaluate(keys, scenarios, eval_key, config, episodes, points, see
     return states, curves, per_seed, pooled, bound_summaries
 
 
+def point_hyperparameters(
+    points: list[dict], size: int, seeds: int, config: Any
+) -> dict[str, np.ndarray]:
+    """The agent axes of a chunk's points as `train_many` hyperparameters: one value per
+    agent (points padded to `size` like the scenarios, each repeated `seeds` times); each
+    value checked by the config first (a ValueError naming the field)."""
+    spec = agents.spec_of(config)
+    names = [n for n in points[0] if n in agent_axes()]
+    for name in names:
+        if name not in spec.traceable:
+            raise ValueError(f"grid axis {name!r}: not a traceable setting of agent "
+                             f"{spec.name!r}; those are {list(spec.traceable)}")  # fmt: skip
+    values = {n: [float(p[n]) for p in _pad(points, size)] for n in names}
+    for name, column in values.items():
+        for value in column:
+            dataclasses.replace(config, **{name: value})
+    return {n: np.repeat(np.asarray(column, np.float32), seeds) for n, column in values.items()}
+
+
 def drl_runner(
     config: Any,
     seeds: int = 3,
@@ -438,8 +466,9 @@ def drl_runner(
         reps = jax.tree.map(lambda a: jnp.repeat(a, seeds, axis=0), stacked)
         seed_keys = jax.random.split(jax.random.key(train_seed), seeds)
         keys = seed_keys[jnp.tile(jnp.arange(seeds), P)]
+        hyperparameters = point_hyperparameters(points, P, seeds, config)
         _, curves, per_seed, pooled, bound_summaries = _train_and_evaluate(
-            keys, reps, key, config, episodes, P, seeds, tuple(bounds)
+            keys, reps, key, hyperparameters, config, episodes, P, seeds, tuple(bounds)
         )
         per_seed, pooled, bound_summaries = jax.device_get((per_seed, pooled, bound_summaries))
         rows = _rows(points, name, {k: v[: len(points)] for k, v in pooled.items()}, seeds)
