@@ -37,7 +37,7 @@ AXES = {"cost_vs_bmax": ["B_max"], "state_input_cost": ["B_max"], "throughput": 
 #: Every module of experiments/ (importing any of them must not touch JAX or XLA_FLAGS).
 MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGURES,
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
-           "bench_online", "bench_scale", "ppo_quality", "brax_compare")  # fmt: skip
+           "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
