@@ -144,8 +144,9 @@ def train_many(
     spec = spec_of(config)
     values = _checked_hyperparameters(spec, config, hyperparameters or {}, n)
     base = dataclasses.replace(config, **{name: _field_default(config, name) for name in values})
-    fn = compiled_train(spec.make_train, base, True, options_key(compiler_options),
-                        tuple(sorted(values)))  # fmt: skip
+    cache_key = (spec.make_train, base, True, options_key(compiler_options))
+    # the same lru_cache entry as `train`'s callers use when nothing is traced
+    fn = compiled_train(*cache_key, tuple(sorted(values))) if values else compiled_train(*cache_key)
     dtype = scenarios.P1.dtype
     if not values:
         return fn(keys, scenarios)
