@@ -12,8 +12,9 @@ costs: README "Results"). Writes k10.{csv,png,json} and k10_gap.png to DIR (runs
 300 evaluation episodes per point instead of the other figures' 1000 (`K10_EPISODES`;
 `--episodes` changes it): at K = 10 the planners cost about 25 ms (mpc) and 3 ms
 (greedy) per env-cycle on one CPU core (experiments/bench_scale.py; greedy's n×n
-objective, mpc's greedy continued along 8 sampled cycles), so 1000 episodes × 8 points
-would take about 2 h on 2 cores.
+objective, mpc's greedy continued along 8 sampled cycles) and the bound more; a chunk of
+4 points took about 75 CPU-minutes with 300 episodes (compilation included), so 1000
+episodes would take about 4 h on 2 cores.
 """
 
 from __future__ import annotations
