@@ -69,9 +69,8 @@ def _final(scenario, configs: dict[str, Any], args) -> dict[str, Any]:
     results = {}
     for name, config in configs.items():
         states, _ = agents.train_many(keys, scenario, config)
-        seeds = [evaluate(scenario, agents.as_scheme(agents.select_agent(states, i), config),
-                          eval_key, episodes=args.final_episodes, name=f"{name}_seed{i}")
-                 for i in range(args.final_seeds)]  # fmt: skip
+        seeds = [evaluate(scenario, agent, eval_key, episodes=args.final_episodes)
+                 for agent in agents.seed_schemes(states, config, name)]  # fmt: skip
         results[name] = pooled(name, seeds)
     diff = paired_difference(results["winner"], results["tuned"])
     return {"results": {k: r.to_dict() for k, r in results.items()},

@@ -218,10 +218,9 @@ def _saved_agents(paths: list[str], scenario: Any) -> dict[str, list]:
                              f"and {scenario.num_states} (give --scenario {path}/scenario.json "
                              "to evaluate on the training scenario)")  # fmt: skip
         name = "drl" if len(paths) == 1 else f"drl{i + 1}"
-        count = agents.num_agents(state)
-        seeds = [agents.select_agent(state, j) for j in range(count)] if count else [state]
-        names = [f"{name}_seed{j}" for j in range(count)] if count > 1 else [name]
-        saved[name] = [agents.as_scheme(s, config, n) for s, n in zip(seeds, names, strict=True)]
+        if agents.num_agents(state) == 1:  # a batch of one seed: its row is the agent's
+            state = agents.select_agent(state, 0)
+        saved[name] = list(agents.seed_schemes(state, config, name))
     return saved
 
 
@@ -386,8 +385,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     _write_metrics_csv(out / "metrics.csv", metrics, run.curve)
 
     eval_key = jax.random.PRNGKey(args.eval_seed)
-    trained = tuple(agents.as_scheme(agents.select_agent(states, i), config, name)
-                    for i, name in enumerate(seed_names))  # fmt: skip
+    trained = agents.seed_schemes(states, config)
     seeds = [evaluate(scenario, agent, eval_key, episodes=args.episodes) for agent in trained]
     # a prescient bound also starts from the sequences of the agents just trained
     baselines = [evaluate(scenario, _with_agents(n, trained), eval_key, episodes=args.episodes,

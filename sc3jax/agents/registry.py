@@ -203,6 +203,16 @@ def as_scheme(state: Any, config: Any, name: str = "drl") -> BoundScheme:
     return BoundScheme(AgentPolicy(config), spec_of(config).policy_params(state), name)
 
 
+def seed_schemes(state: Any, config: Any, name: str = "drl") -> tuple[BoundScheme, ...]:
+    """Every agent of a train state as a `BoundScheme`: one, named `name`, for a single
+    agent; one per seed, named `<name>_seed<i>`, for a seed batch (`train_many`)."""
+    count = num_agents(state)
+    if not count:
+        return (as_scheme(state, config, name),)
+    return tuple(as_scheme(select_agent(state, i), config, f"{name}_seed{i}")
+                 for i in range(count))  # fmt: skip
+
+
 def action_map_of(config: Any) -> ActionMap:
     """The action map (model §1.2) of the agent that `config` configures."""
     return get_action_map(spec_of(config).action_type(config))

@@ -36,7 +36,7 @@ import numpy as np
 
 from sc3jax.agents import checkpoint
 from sc3jax.agents.core import broadcast_scenarios, compiled_segment, options_key
-from sc3jax.agents.registry import as_scheme, select_agent, spec_of
+from sc3jax.agents.registry import seed_schemes, spec_of
 from sc3jax.evaluation.evaluate import evaluate
 from sc3jax.loop.scenario import Scenario
 
@@ -194,9 +194,8 @@ def _evaluate_segment(
 ) -> None:  # fmt: skip
     """Evaluate every seed's current policy on the run's fixed draws; keep the best."""
     key = jax.random.PRNGKey(plan.eval_seed)
-    seeds = len(next(iter(history["metrics"].values())))
-    costs = [evaluate(scenario, as_scheme(select_agent(state, i), config), key,
-                      episodes=plan.eval_episodes).cost_mean for i in range(seeds)]  # fmt: skip
+    costs = [evaluate(scenario, agent, key, episodes=plan.eval_episodes).cost_mean
+             for agent in seed_schemes(state, config)]  # fmt: skip
     mean = float(np.mean(costs))
     steps = int(np.max([row[-1] for row in history["metrics"]["env_steps"]]))
     history["curve"].append({"records": history["records"], "env_steps": steps,

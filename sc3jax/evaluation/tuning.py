@@ -67,9 +67,8 @@ def check_space(config: Any, space: Mapping[str, tuple[float, float, bool]]) -> 
 
 def _costs(states: Any, scenario: Scenario, config: Any, key: jax.Array, episodes: int):
     """Evaluation cost of each agent of a batch (same draws for all)."""
-    count = agents.num_agents(states)
-    schemes = [agents.as_scheme(agents.select_agent(states, i), config) for i in range(count)]
-    return np.array([evaluate(scenario, s, key, episodes=episodes).cost_mean for s in schemes])
+    return np.array([evaluate(scenario, agent, key, episodes=episodes).cost_mean
+                     for agent in agents.seed_schemes(states, config)])  # fmt: skip
 
 
 def tune(
