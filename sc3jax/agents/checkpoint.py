@@ -41,6 +41,17 @@ STATE_FILE, CONFIG_FILE, SCENARIO_FILE, META_FILE = (
 )
 
 
+def with_raw_key(state: Any) -> Any:
+    """The train state with its typed PRNG key as raw key data (typed keys do not
+    serialise, here nor in orbax)."""
+    return state.replace(key=jax.random.key_data(state.key))
+
+
+def with_typed_key(raw: Any) -> Any:
+    """The inverse of `with_raw_key`."""
+    return raw.replace(key=jax.random.wrap_key_data(raw.key))
+
+
 def save(path: str | Path, state: Any, config: Any, scenario: Scenario) -> Path:
     """Write a checkpoint directory.
 
@@ -57,7 +68,7 @@ def save(path: str | Path, state: Any, config: Any, scenario: Scenario) -> Path:
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     spec = spec_of(config)
-    raw = state.replace(key=jax.random.key_data(state.key))  # typed keys do not serialise
+    raw = with_raw_key(state)
     payload = {"agent": spec.name, "fields": dataclasses.asdict(config)}
     contents = {
         STATE_FILE: serialization.to_bytes(jax.device_get(raw)),
@@ -139,10 +150,10 @@ def load(path: str | Path) -> tuple[Any, Any, Scenario]:
         template = jax.vmap(lambda k: spec.init_state(k, scenario, config))(keys)
     else:
         template = spec.init_state(key, scenario, config)
-    template = template.replace(key=jax.random.key_data(template.key))
+    template = with_raw_key(template)
     try:
         state = serialization.from_bytes(template, (path / STATE_FILE).read_bytes())
     except Exception as err:  # msgpack and flax raise many types for malformed bytes
         raise ValueError(f"checkpoint file {path / STATE_FILE}: unreadable ({err!r})") from err
     _check_shapes(path, template, state)
-    return state.replace(key=jax.random.wrap_key_data(state.key)), config, scenario
+    return with_typed_key(state), config, scenario

@@ -84,15 +84,6 @@ class SegmentedRun:
     resumed_from: int  # records restored from a checkpoint (0: a fresh run)
 
 
-def _raw(state: Any) -> Any:
-    """The state with its typed PRNG key as raw key data (orbax stores plain arrays)."""
-    return state.replace(key=jax.random.key_data(state.key))
-
-
-def _typed(raw: Any) -> Any:
-    return raw.replace(key=jax.random.wrap_key_data(raw.key))
-
-
 def _manager(run_dir: Path, plan: SegmentPlan) -> Any:
     import orbax.checkpoint as ocp
 
@@ -147,10 +138,10 @@ def train_in_segments(
     history: dict[str, Any] = {"records": 0, "metrics": {}, "curve": [], "best": None}
     start = manager.latest_step() if resume else None
     if start is not None:
-        items = ocp.args.Composite(state=ocp.args.StandardRestore(_raw(state)),
+        items = ocp.args.Composite(state=ocp.args.StandardRestore(checkpoint.with_raw_key(state)),
                                    history=ocp.args.JsonRestore())  # fmt: skip
         restored = manager.restore(start, args=items)
-        state, history = _typed(restored.state), dict(restored.history)
+        state, history = checkpoint.with_typed_key(restored.state), dict(restored.history)
     resumed_from = history["records"]
     writer = _writer(run_dir) if plan.tensorboard else None
     clock, clock_records = time.perf_counter(), history["records"]
@@ -163,7 +154,7 @@ def train_in_segments(
             _evaluate_segment(run_dir, history, state, scenario, config, plan)
         if writer is not None:
             _log(writer, history, new)
-        items = ocp.args.Composite(state=ocp.args.StandardSave(_raw(state)),
+        items = ocp.args.Composite(state=ocp.args.StandardSave(checkpoint.with_raw_key(state)),
                                    history=ocp.args.JsonSave(history))  # fmt: skip
         manager.save(history["records"], args=items)
         manager.wait_until_finished()
