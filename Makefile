@@ -16,12 +16,18 @@ lint: install
 	.venv/bin/ruff check sc3jax tests experiments
 	.venv/bin/lint-imports
 
-# The fast suite (what CI runs), on both cores; `test-all` adds the tests marked slow.
+# The fast suite (what CI runs), on both cores, a test file per worker (module fixtures are
+# built once); `test-all` adds the tests marked slow.
 test: lint
-	$(PY) -m pytest -q -n 2
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
-test-all: lint
-	$(PY) -m pytest -q -n 2 -m ""
+# The W&B extra too, so that the offline W&B logging test runs.
+.venv/.installed-wandb: .venv/.installed
+	$(PIP) install -q -e ".[test,wandb]"
+	touch $@
+
+test-all: lint .venv/.installed-wandb
+	$(PY) -m pytest -q -n 2 --dist loadfile -m ""
 
 # The main job: train the PPO allocator (tuned preset, B_max = 50 kHz, 4e5 steps), then
 # evaluate it next to every baseline on 1000 common-random-number episodes (replaces runs/main).

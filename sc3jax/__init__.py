@@ -3,14 +3,15 @@
 The model is described in docs/model.md (cited as "model §N" throughout). Packages,
 each importing only from those before it: `loop` (scenario, channel, control, env,
 wrappers, reward) → `schemes` → `agents` → `evaluation` → `deploy` → `compat` → `cli`.
-`import sc3jax` loads the loop, the schemes and the evaluator, not the trainers
-(`from sc3jax import agents` does).
+`devices` shards a batch's leading axis over every device (and process). `import
+sc3jax` loads the loop, the schemes and the evaluator, not the trainers (`from sc3jax
+import agents` does).
 """
 
 from importlib import metadata as _metadata
 
 from sc3jax import schemes
-from sc3jax.configure import configure_cpu
+from sc3jax.configure import configure_cpu, initialize_distributed
 from sc3jax.evaluation.evaluate import evaluate
 from sc3jax.loop import channel, control, env, wrappers
 from sc3jax.loop.scenario import Scenario, make_scenario, paper_scenario
@@ -28,6 +29,7 @@ __all__ = [
     "control",
     "env",
     "evaluate",
+    "initialize_distributed",
     "make_scenario",
     "paper_scenario",
     "schemes",

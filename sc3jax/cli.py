@@ -22,8 +22,8 @@ from typing import Any, NoReturn
 import jax
 
 import sc3jax
-from sc3jax import agents
-from sc3jax.configure import configure_cpu
+from sc3jax import agents, devices
+from sc3jax.configure import configure_cpu, initialize_distributed
 from sc3jax.evaluation import sweep
 from sc3jax.files import atomic_target, json_text, versions, write_atomic
 from sc3jax.loop.scenario import SYSTEMS
@@ -295,8 +295,9 @@ def _agent_config(args: argparse.Namespace) -> Any:
 RUN_FILE = "run.json"
 #: What a train run writes in --out (removed first by --overwrite, so no old checkpoint
 #: or event file is mistaken for the new run's).
-TRAIN_OUTPUTS = ("checkpoints", "tensorboard", "best", "best.new", "best.old", "checkpoint",
-                 "metrics.csv", "learning_curve.png", "evaluation.json", RUN_FILE)  # fmt: skip
+TRAIN_OUTPUTS = ("checkpoints", "tensorboard", "wandb", "best", "best.new", "best.old",
+                 "checkpoint", "metrics.csv", "learning_curve.png", "evaluation.json",
+                 RUN_FILE)  # fmt: skip
 
 
 def _resumed_args(args: argparse.Namespace) -> argparse.Namespace:
@@ -329,9 +330,16 @@ def _segment_plan(args: argparse.Namespace) -> Any:
                         ("--eval-episodes", args.eval_episodes)):  # fmt: skip
         if not 0 <= value <= 10**9:
             raise ValueError(f"{flag}: must be an integer in [0, 1e9], got {value}")
+    if args.wandb is not None:
+        if not args.wandb.strip():
+            raise ValueError("--wandb: give a project name")
+        import importlib.util
+
+        if importlib.util.find_spec("wandb") is None:
+            raise ValueError("--wandb: needs the wandb package (pip install 'sc3jax[wandb]')")
     return SegmentPlan(checkpoint_every=args.checkpoint_every,
                        eval_episodes=args.eval_episodes, eval_seed=args.eval_seed,
-                       tensorboard=args.tensorboard)  # fmt: skip
+                       tensorboard=args.tensorboard, wandb_project=args.wandb)  # fmt: skip
 
 
 def _fresh_run_dir(args: argparse.Namespace) -> Path:
@@ -474,6 +482,7 @@ def _load_grid_file(path: str) -> dict[str, Any]:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    _join_processes(args)  # before JAX computes anything (the grid's scenarios do)
     spec: dict[str, Any] = _load_grid_file(args.grid_file) if args.grid_file else {"axes": {}}
     axes = {k: tuple(v if isinstance(v, list) else [v]) for k, v in spec["axes"].items()}
     axes.update(_parse_grid([t for group in args.grid for t in group]))
@@ -505,6 +514,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     rows = sweep.run_sweep(grid, schemes, args.out, seed=args.seed, episodes=args.episodes,
                            chunk_size=args.chunk_size, drl=drl)  # fmt: skip
     elapsed = time.perf_counter() - start
+    if not devices.is_primary():
+        return 0  # process 0 writes the results
     out = Path(args.out)
     sweep.write_csv(rows, out / "results.csv")
     payload = {"config": {"command": "sweep", "grid": grid.to_dict(), "schemes": schemes,
@@ -517,6 +528,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     write_atomic(out / "sweep.json", json_text(payload))
     print(f"{len(rows)} rows in {elapsed:.1f} s -> {out / 'results.csv'}")
     return 0
+
+
+def _join_processes(args: argparse.Namespace) -> None:
+    """`jax.distributed.initialize` when --coordinator is given (all three flags or none)."""
+    given = [args.coordinator, args.num_processes, args.process_id]
+    if given.count(None) == 3:
+        return
+    if None in given:
+        raise ValueError("--coordinator, --num-processes, --process-id: give all three or none")
+    initialize_distributed(args.coordinator, args.num_processes, args.process_id)
 
 
 def _check_agent_axes(grid: Any, config: Any) -> None:
@@ -666,6 +687,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "that picks best/ (0: none; default: %(default)s)")  # fmt: skip
     tr.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=True,
                     help="TensorBoard event files in DIR/tensorboard (default: on)")  # fmt: skip
+    tr.add_argument("--wandb", metavar="PROJECT",
+                    help="also log to this Weights & Biases project (files in DIR/wandb; "
+                         "WANDB_MODE=offline for no network)")  # fmt: skip
     _add_agent_args(tr)
     tr.set_defaults(func=cmd_train)
 
@@ -688,6 +712,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--seeds", type=int, default=3,
                     help="drl: agents per grid point (default: %(default)s)")  # fmt: skip
     sw.add_argument("--out", default="runs/sweep", metavar="DIR", help="default: %(default)s")
+    dist = sw.add_argument_group('several processes (jax.distributed; README "Several hosts")')
+    dist.add_argument("--coordinator", metavar="HOST:PORT",
+                      help="process 0's address, the same in every process")  # fmt: skip
+    dist.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
+    dist.add_argument("--process-id", type=int, metavar="I", help="this process, in [0, N)")
     _add_agent_args(sw)
     sw.set_defaults(func=cmd_sweep)
     return parser

@@ -1,4 +1,5 @@
-"""Process-wide XLA settings for CPU runs: one explicit call, no import side effects."""
+"""Process-wide settings, each one explicit call with no import side effects: XLA flags
+for CPU runs, and joining a multi-process run."""
 
 from __future__ import annotations
 
@@ -31,3 +32,30 @@ def configure_cpu(devices: int | None = None) -> str:
     flags += [flag for flag in wanted if flag.split("=")[0] not in present]
     os.environ["XLA_FLAGS"] = " ".join(flags)
     return os.environ["XLA_FLAGS"]
+
+
+def initialize_distributed(coordinator: str, num_processes: int, process_id: int) -> None:
+    """Join a multi-process JAX run (`jax.distributed.initialize`; CPU collectives by gloo),
+    after which `jax.devices()` lists the devices of every process. Call it first, before
+    any JAX computation, with the same `coordinator` and `num_processes` in every process.
+
+    Args:
+      coordinator: HOST:PORT of process 0's coordination service.
+      num_processes: the number of processes, >= 1.
+      process_id: this process's index in [0, num_processes).
+
+    Raises:
+      ValueError: naming the argument, for a malformed address or an index out of range.
+    """
+    host, _, port = coordinator.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--coordinator: must be HOST:PORT with PORT in [1, 65535], "
+                         f"got {coordinator!r}")  # fmt: skip
+    if isinstance(num_processes, bool) or not isinstance(num_processes, int) or num_processes < 1:
+        raise ValueError(f"--num-processes: must be an integer >= 1, got {num_processes!r}")
+    if not isinstance(process_id, int) or not 0 <= process_id < num_processes:
+        raise ValueError(f"--process-id: must be an integer in [0, {num_processes - 1}], "
+                         f"got {process_id!r}")  # fmt: skip
+    import jax  # here, not at the top: configure_cpu must run before jax is imported
+
+    jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)

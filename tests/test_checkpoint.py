@@ -89,6 +89,7 @@ def test_round_trip(tmp_path, scenario, obs, algo):
     assert np.ptp(a) > 0.1  # the perturbed actor acts non-trivially
 
 
+@pytest.mark.slow  # a vmapped template, op by op
 def test_seed_batch_round_trip(tmp_path, scenario, obs):
     config = CONFIGS["ppo"]
     spec = agents.spec_of(config)
@@ -109,6 +110,7 @@ def test_seed_batch_round_trip(tmp_path, scenario, obs):
     assert not np.allclose(acts[0], acts[1])
 
 
+@pytest.mark.slow  # another PPO template and actor compilation
 def test_format_1_loads_as_ppo(tmp_path, scenario, obs):
     """A format-1 checkpoint (PPO only: config.json holds the fields, meta version 1)."""
     config = CONFIGS["ppo"]

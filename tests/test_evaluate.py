@@ -126,6 +126,7 @@ def _assert_same_results(a, b):
         np.testing.assert_allclose(v, b.to_dict()[k], rtol=1e-5, err_msg=k)
 
 
+@pytest.mark.slow  # compiles PPO's evaluation twice
 def test_ppo_agents_share_one_compiled_evaluation_equal_to_the_plain_scheme(scenario):
     """Two PPO agents of one config evaluated one after the other as bound schemes
     (parameters traced): one compilation. Each result equals evaluating the agent's plain
@@ -146,6 +147,7 @@ def test_ppo_agents_share_one_compiled_evaluation_equal_to_the_plain_scheme(scen
     _assert_same_results(b, plain)
 
 
+@pytest.mark.slow  # compiles SAC's evaluation twice
 def test_sac_agent_as_bound_scheme_equals_its_plain_scheme(scenario):
     state, config = _agent("sac", scenario)
     key = jax.random.PRNGKey(11)

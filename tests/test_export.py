@@ -52,7 +52,8 @@ def _stats(key, sizes):
 
 @pytest.mark.parametrize(
     ("network", "normalize_obs"),
-    [("three_path", False), ("mlp", True),  # three_path + normalize_obs: the next test
+    [pytest.param("three_path", False, marks=pytest.mark.slow),  # three_path: the next test
+     ("mlp", True),
      pytest.param("three_path", True, marks=pytest.mark.slow),
      pytest.param("mlp", False, marks=pytest.mark.slow)],
 )  # fmt: skip
@@ -127,7 +128,9 @@ def _spread_offpolicy(state, scale=100.0):
     return state.replace(learner=state.learner.replace(actor_params=params))
 
 
-@pytest.mark.parametrize(("algo", "output"), [("sac", "tanh_mean"), ("td3", "tanh")])
+@pytest.mark.parametrize(
+    ("algo", "output"), [("sac", "tanh_mean"), pytest.param("td3", "tanh", marks=pytest.mark.slow)]
+)
 def test_numpy_actor_matches_offpolicy_actor(tmp_path, scenario, algo, output):
     """SAC (tanh of the Gaussian mean) and TD3 (tanh of the actor): the NumPy forward pass
     of the exported trunk and head matches the JAX deterministic actor."""
@@ -152,6 +155,7 @@ def test_numpy_actor_matches_offpolicy_actor(tmp_path, scenario, algo, output):
         export_actor_npz(batch, config, tmp_path / "batch.npz")
 
 
+@pytest.mark.slow  # compiles the scheduling actor
 def test_numpy_actor_scheduling_mask(tmp_path, scenario):
     """A PPO scheduling agent exports as a 0/1 mask (logits > 0), equal to policy_action."""
     sizes, K = env.observation_sizes(scenario), scenario.num_sensors

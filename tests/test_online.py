@@ -152,6 +152,7 @@ def test_info_matches_the_functional_update(setup):
     assert alloc.info["precision"][1] == 0.0  # the missing reading
 
 
+@pytest.mark.slow  # a checkpoint round trip and the allocator's compilation
 def test_from_checkpoint(tmp_path, setup):
     s, config, params, alloc = setup
     state = ppo.init_state(jax.random.key(0), s, config).replace(params=params)
@@ -213,7 +214,7 @@ def _check_allocator_is_the_scheme(alloc, state, config, s):
     return outs
 
 
-@pytest.mark.parametrize("algo", ["sac", "td3"])
+@pytest.mark.parametrize("algo", ["sac", pytest.param("td3", marks=pytest.mark.slow)])
 def test_offpolicy_allocator(algo, setup):
     """OnlineAllocator for SAC and TD3: the deterministic actor's eq. B_k allocation."""
     s = setup[0]
@@ -228,6 +229,7 @@ def test_offpolicy_allocator(algo, setup):
         assert np.ptp(B) > 1e3  # not the equal split
 
 
+@pytest.mark.slow  # compiles the scheduling policy's allocator
 def test_scheduling_allocator(setup):
     """A PPO scheduling agent online: B is the schedule's equal split (0 for the others)."""
     s = setup[0]

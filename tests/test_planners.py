@@ -58,6 +58,7 @@ def test_posterior_matches_the_filter_and_is_finite_for_silent_sensors(x64):
     np.testing.assert_allclose(none, states.P, rtol=1e-12)
 
 
+@pytest.mark.slow  # float64 compilation of the n x n form and its gradient
 def test_posterior_above_the_unrolled_size_matches_the_filter_and_its_gradient(x64):
     s = paper_scenario(system="k10", B_max=75e3)
     assert s.num_sensors > planning.MAX_UNROLLED_SENSORS  # the Gauss–Jordan loop
@@ -78,6 +79,7 @@ def test_posterior_above_the_unrolled_size_matches_the_filter_and_its_gradient(x
     np.testing.assert_allclose(jnp.sum(jax.grad(f)(B[4]) * direction), fd, rtol=1e-5)
 
 
+@pytest.mark.slow  # float64 gradient of a 6-cycle sequence cost
 def test_sequence_cost_gradient_matches_finite_differences(x64):
     s = paper_scenario(B_max=40e3, horizon=6)
     key = jax.random.PRNGKey(2)
@@ -99,6 +101,7 @@ def test_sequence_cost_gradient_matches_finite_differences(x64):
     assert np.all(np.isfinite(g0)) and np.all(g0[:, 1] == 0)
 
 
+@pytest.mark.slow  # float64 compilations of the sequence cost and greedy's objective
 def test_sequence_cost_of_one_cycle_is_greedys_objective(x64):
     s = paper_scenario(B_max=50e3)
     states = _states(jax.random.PRNGKey(5), s, 8)
@@ -143,6 +146,7 @@ def mpc_states():
     )
 
 
+@pytest.mark.slow  # compiles a batched mpc plan and greedy (mpc: test_schemes' one-sensor case)
 def test_mpc_with_horizon_one_is_greedy(mpc_states):
     s, states, keys = mpc_states
     B, f, f_greedy = _PLAN(MPC(horizon=1), keys, states, s)
@@ -211,6 +215,7 @@ def test_prescient_is_below_every_start_on_every_episode(B_max, agent):
     np.testing.assert_allclose(f_starts[:, 0] / SHORT, exp, rtol=2e-4)
 
 
+@pytest.mark.slow  # compiles a bound's plan, its evaluation and the replay
 def test_prescient_replay_reproduces_its_objective():
     s = _two_sensors(B_max=15e3, horizon=SHORT)
     bound = prescient_scheme(starts=("equal",), iterations=20, descents=2)

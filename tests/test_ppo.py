@@ -289,6 +289,7 @@ def test_train_shapes_metrics_and_policy_action(small_scenario, tiny_train):
     np.testing.assert_allclose(jax.jit(actor)(one), a[0], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # separate trainings next to the batched one
 def test_vmap_over_seeds_and_scenarios_equals_separate_runs(tiny_train):
     """train_many over 3 (key, scenario) pairs: two seeds on one scenario, and three
     scenarios (a stack), each equal to its own single run."""
@@ -408,6 +409,7 @@ def test_paper_setting_beats_equal_allocation_at_50khz():
     assert trained < 0.85 * equal < rand, (trained, equal, rand)
 
 
+@pytest.mark.slow  # six single trainings next to the batched one
 def test_hyperparameter_grid_compiles_once_and_equals_single_runs(small_scenario):
     """3 learning rates × 2 seeds as traced leaves: one executable for this grid and for
     another grid of the same fields, and each agent equals its own single run."""

@@ -102,6 +102,7 @@ def test_rollout_actions_are_masks(small_scenario):
     assert np.all(np.isfinite(np.asarray(traj.cost)))
 
 
+@pytest.mark.slow  # compiles the scheduling actor and its evaluation
 def test_policy_action_and_agent_scheme(small_scenario):
     state = ppo.init_state(jax.random.key(0), small_scenario, TINY)
     obs = jax.tree.map(lambda x: x[0], state.obs)
@@ -140,6 +141,7 @@ def test_vmap_over_seeds_equals_two_runs_and_no_nan(tiny_train, small_scenario):
     np.testing.assert_array_equal(states.params["params"]["log_std"], 0.0)
 
 
+@pytest.mark.slow  # trains the scheduling policy
 def test_no_nan_at_20khz_with_terminations(tiny_train):
     s = sc.paper_scenario(B_max=20e3, horizon=20)
     state, m = tiny_train(jax.random.key(0), s)

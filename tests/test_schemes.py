@@ -57,7 +57,8 @@ def _sum_rate(B, h2, s):
     return jnp.sum(channel.fbl_rate(B, h2, s.p, s.N0, s.T, s.eps), axis=-1)
 
 
-@pytest.fixture(scope="module", params=[20e3, 50e3], ids=["20kHz", "50kHz"])
+@pytest.fixture(scope="module", params=[20e3, pytest.param(50e3, marks=pytest.mark.slow)],
+                ids=["20kHz", "50kHz"])  # fmt: skip
 def batch(request):
     s = paper_scenario(B_max=request.param)
     return s, _states(jax.random.PRNGKey(int(request.param)), s, N_STATES)
@@ -213,7 +214,8 @@ def test_weak_channels_leave_budget_unspent(x64):
     [
         # float64 compilation of the unrolled K×K form, its gradient and the reference
         pytest.param("paper", None, marks=pytest.mark.slow),
-        ("k10", None),  # above MAX_UNROLLED_SENSORS: the n×n square-root form
+        # above MAX_UNROLLED_SENSORS: the n×n square-root form
+        pytest.param("k10", None, marks=pytest.mark.slow),
         ("paper", 16),
     ],
     ids=["K4n4", "K10n10", "K16n4"],
@@ -253,6 +255,7 @@ def test_greedy_never_worse_than_equal(batch):
     assert np.mean(f_greedy < f_equal * (1 - 1e-3)) > 0.5
 
 
+@pytest.mark.slow  # compiles greedy's pair-drop search above its unrolled size
 def test_greedy_above_the_pair_drop_size_is_feasible_and_beats_its_fixed_points():
     """K = 24 sensors on the 4-state plant: ranked-prefix starts (linear in K), the budget
     met, never worse than equal or any single sensor with the whole budget."""

@@ -4,10 +4,12 @@ killed with SIGKILL, then resumed."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -60,6 +62,7 @@ def test_segments_cover_the_run_and_save_every_segment(full_run):
     assert sorted(os.listdir(run_dir / trainer.CHECKPOINTS)) == ["4", "5"]  # max_to_keep 2
 
 
+@pytest.mark.slow  # trains the run's last segments again
 def test_resume_from_an_earlier_segment_is_bit_identical(full_run, tmp_path, keys, scenario):
     """A run whose last saved segment is records = 4 (as if killed during the last
     segment) resumes to the same states, metrics, curve and best as the run not stopped."""
@@ -104,6 +107,63 @@ def test_tensorboard_events_hold_every_metric(full_run):
     assert [e.step for e in curve] == [p["env_steps"] for p in run.curve]
     np.testing.assert_allclose([e.value for e in curve], [p["eval_cost"] for p in run.curve],
                                rtol=1e-6)  # fmt: skip
+
+
+def _wandb_records(path: Path) -> list[bytes]:
+    """The protobuf records of a .wandb file: a 7-byte header, then LevelDB-log blocks of
+    32 KiB holding records cut into FULL/FIRST/MIDDLE/LAST chunks with 7-byte headers."""
+    data, block, records, pending = path.read_bytes(), 32768, [], b""
+    assert data[:4] == b":W&B"
+    position = 7
+    while position + 7 <= len(data):
+        if block - position % block < 7:  # too little room for a header: padding
+            position += block - position % block
+            continue
+        _, length, kind = struct.unpack("<IHB", data[position : position + 7])
+        chunk = data[position + 7 : position + 7 + length]
+        position += 7 + length
+        if kind in (1, 2):  # FULL, FIRST
+            pending = chunk
+        elif kind in (3, 4):  # MIDDLE, LAST
+            pending += chunk
+        if kind in (1, 4):
+            records.append(pending)
+    return records
+
+
+def _wandb_history(run_dir: Path) -> list[dict]:
+    """The history rows of the offline W&B run under run_dir."""
+    from wandb.proto import wandb_internal_pb2
+
+    (path,) = (run_dir / trainer.WANDB).glob("offline-run-*/run-*.wandb")
+    rows = []
+    for data in _wandb_records(path):
+        record = wandb_internal_pb2.Record()
+        record.ParseFromString(data)
+        if record.WhichOneof("record_type") == "history":
+            rows.append({item.key or "/".join(item.nested_key): json.loads(item.value_json)
+                         for item in record.history.item})  # fmt: skip
+    return rows
+
+
+def test_wandb_offline_run_holds_every_metric(full_run, tmp_path, keys, scenario, monkeypatch):
+    pytest.importorskip("wandb")  # the `wandb` extra (make test-all installs it)
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    plan = dataclasses.replace(PLAN, tensorboard=False, wandb_project="sc3jax-test")
+    run = trainer.train_in_segments(tmp_path, keys, scenario, TINY, plan,
+                                    compiler_options=core.FAST_COMPILE)  # fmt: skip
+    assert _same(run.metrics, full_run[1].metrics)  # the same run, other sinks
+    rows = _wandb_history(tmp_path)
+    steps = run.metrics["env_steps"].max(axis=0)
+    cost = [(row["_step"], row["train/cost"]) for row in rows if "train/cost" in row]
+    assert [step for step, _ in cost] == steps.tolist()
+    np.testing.assert_allclose([v for _, v in cost], run.metrics["cost"].mean(axis=0), rtol=1e-6)
+    for name in run.metrics:
+        if name != "env_steps":
+            assert any(f"train_seed1/{name}" in row for row in rows), name
+    curve = [row["eval/cost"] for row in rows if "eval/cost" in row]
+    np.testing.assert_allclose(curve, [p["eval_cost"] for p in run.curve], rtol=1e-6)
 
 
 def test_best_holds_the_policies_of_the_lowest_evaluation(full_run, scenario):
@@ -170,6 +230,7 @@ def test_train_killed_with_sigkill_then_resumed_equals_an_uninterrupted_run(tmp_
     ).read_bytes()
 
 
+@pytest.mark.slow  # compiles sc3jax evaluate --checkpoint
 def test_evaluate_checkpoint_reproduces_the_curve_at_best(full_run, tmp_path, capsys):
     """`sc3jax evaluate --checkpoint DIR/best --scenario DIR/best/scenario.json` on the
     run's evaluation draws gives each seed's cost of the curve's best point."""

@@ -72,6 +72,7 @@ def orthogonal(gain: float) -> Callable[..., Array]:
     return init
 
 
+@jax.jit  # one compiled program per shape: eager inits (checkpoint templates) reuse it
 def _householder_q(z: Array) -> Array:
     """Q (p, q) of z = Q R (p ≥ q) with diag(R) > 0, by q Householder reflections
     H_j = I − 2 v_j v_jᵀ (Golub & Van Loan, Alg. 5.2.1), then Q = H_0 ⋯ H_{q−1} [I; 0]."""

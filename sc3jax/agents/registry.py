@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sc3jax import devices
 from sc3jax.agents.core import broadcast_scenarios, compiled_train, options_key
 from sc3jax.loop.env import Observation
 from sc3jax.loop.scenario import Scenario
@@ -138,6 +139,10 @@ def train_many(
 
     Returns:
       (train states, metrics), each with the leading axis n.
+
+    Called eagerly, the leading axis is sharded over every visible device
+    (`sc3jax.devices`; padded to a multiple of the device count with copies of the last
+    agent, which are dropped); inside a caller's jit, the caller places it.
     """
     n = keys.shape[0]
     scenarios = broadcast_scenarios(scenarios, n)
@@ -148,9 +153,11 @@ def train_many(
     # the same lru_cache entry as `train`'s callers use when nothing is traced
     fn = compiled_train(*cache_key, tuple(sorted(values))) if values else compiled_train(*cache_key)
     dtype = scenarios.P1.dtype
-    if not values:
-        return fn(keys, scenarios)
-    return fn(keys, scenarios, {k: jnp.asarray(v, dtype) for k, v in values.items()})
+    inputs = (keys, scenarios, {k: jnp.asarray(v, dtype) for k, v in values.items()})
+    inputs = inputs if values else inputs[:2]
+    if isinstance(keys, jax.core.Tracer):  # inside the caller's jit, which places the inputs
+        return fn(*inputs)
+    return devices.first(fn(*devices.spread(inputs, devices.batch_mesh())), n)
 
 
 def _field_default(config: Any, name: str) -> Any:

@@ -4,10 +4,10 @@ A `Grid` names axes over scenario fields (`AXES`); every grid point becomes a
 validated scenario (on the host, before anything compiles) and the points are
 stacked along a leading axis. Each scheme is then evaluated on all points of
 a chunk by one vmapped, jitted program, with the grid axis sharded over every
-visible device (`jax.sharding.Mesh` + `NamedSharding`; on one host with N
-devices or, after `jax.distributed.initialize()`, over a cluster). Finished
-chunks are written to disk at once, and a rerun with the same grid resumes,
-skipping them.
+visible device (`sc3jax.devices`: on one host with N devices or, after
+`jax.distributed.initialize()`, over several processes or hosts, where every process
+runs the same sweep and process 0 reads and writes the files). Finished chunks are
+written to disk at once, and a rerun with the same grid resumes, skipping them.
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh
 
-from sc3jax import agents
+from sc3jax import agents, devices
 from sc3jax.evaluation.evaluate import (
     check_episodes,
     episode_metrics,
@@ -147,11 +147,6 @@ class Grid:
                 "base_file": self.base_file}  # fmt: skip
 
 
-def grid_mesh() -> Mesh:
-    """A 1-D mesh over every visible device (all hosts after jax.distributed.initialize)."""
-    return Mesh(np.array(jax.devices()), ("grid",))
-
-
 def _pad(points: list, size: int) -> list:
     """Repeat the last point up to `size`, so every chunk has one shape (one compile)."""
     return points + [points[-1]] * (size - len(points))
@@ -159,9 +154,7 @@ def _pad(points: list, size: int) -> list:
 
 def shard_stack(scenarios: Sequence[Scenario], mesh: Mesh) -> Scenario:
     """Stack scenarios and place the leading (grid) axis across the mesh."""
-    stacked = stack(list(scenarios))
-    sharding = NamedSharding(mesh, PartitionSpec("grid"))
-    return jax.device_put(stacked, sharding)
+    return devices.shard_leading(stack(list(scenarios)), mesh)
 
 
 def _rows(points: list[dict], scheme: str, summary: dict[str, np.ndarray], seeds: int) -> list:
@@ -210,6 +203,10 @@ def run_sweep(
     on its objective. A scheme among a bound's registered starts (greedy, mpc) takes its rows
     from the episodes it played while the bound planned (the same keys, the evaluator's own
     episode mechanism), so it is not evaluated twice.
+
+    In several processes (after `jax.distributed.initialize`) every process calls this with
+    the same arguments; process 0 reads and writes the chunks and returns every row, the
+    others return the rows of the chunks computed in this call.
     """
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size: must be an integer >= 1, got {chunk_size!r}")
@@ -225,8 +222,8 @@ def run_sweep(
     out_dir = Path(out_dir)
     chunk_dir = out_dir / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
-    mesh = grid_mesh()
-    chunk_size = math.ceil(chunk_size / mesh.size) * mesh.size  # divides over the devices
+    mesh = devices.batch_mesh()
+    chunk_size = devices.padded_size(chunk_size, mesh)  # divides over the devices
     payload = {"grid": grid.to_dict(), "schemes": list(schemes), "seed": seed,
                "episodes": episodes, "chunk_size": chunk_size,
                "drl": getattr(drl, "settings", None)}  # fmt: skip
@@ -238,16 +235,16 @@ def run_sweep(
     num_chunks = math.ceil(len(points) / chunk_size)
     rows: list[dict] = []
     iterator = range(num_chunks)
-    if progress:
+    if progress and devices.is_primary():
         from tqdm import tqdm
 
         iterator = tqdm(iterator, desc="sweep chunks", unit="chunk")
     done_now = 0
     for c in iterator:
         path = chunk_dir / f"chunk_{c:04d}.json"
-        saved = read_chunk(path, fingerprint)
-        if saved is not None:
-            rows += saved
+        saved = read_chunk(path, fingerprint) if devices.is_primary() else None
+        if devices.primary_says(saved is not None):  # every process skips it, or none
+            rows += saved or []
             continue
         if stop_after_chunks is not None and done_now >= stop_after_chunks:
             break
@@ -261,7 +258,7 @@ def run_sweep(
             chunk_rows += drl_rows
             costs.update(drl_costs)
         for name in [n for n in schemes if _is_bound(n) and n not in bounds]:
-            summary, starts = jax.device_get(
+            summary, starts = devices.to_host(
                 evaluate_stacked(stacked, name, key, episodes, with_starts=True)
             )
             for scheme, scheme_summary in {name: summary, **starts}.items():
@@ -270,12 +267,13 @@ def run_sweep(
         for name in schemes:
             if name == "drl" or name in costs:
                 continue  # trained by drl, or a bound or a bound's start (its own episodes)
-            summary = jax.device_get(evaluate_stacked(stacked, name, key, episodes))
+            summary = devices.to_host(evaluate_stacked(stacked, name, key, episodes))
             chunk_rows += _rows(chunk_points, name, summary, seeds=1)
             costs[name] = summary["episode_cost"]
         chunk_rows = _in_scheme_order(chunk_rows, schemes)
         _add_paired(chunk_rows, costs, paired_vs)
-        write_chunk(path, fingerprint, chunk_rows)
+        if devices.is_primary():
+            write_chunk(path, fingerprint, chunk_rows)
         rows += chunk_rows
         done_now += 1
     return rows
@@ -470,7 +468,7 @@ def drl_runner(
         _, curves, per_seed, pooled, bound_summaries = _train_and_evaluate(
             keys, reps, key, hyperparameters, config, episodes, P, seeds, tuple(bounds)
         )
-        per_seed, pooled, bound_summaries = jax.device_get((per_seed, pooled, bound_summaries))
+        per_seed, pooled, bound_summaries = devices.to_host((per_seed, pooled, bound_summaries))
         rows = _rows(points, name, {k: v[: len(points)] for k, v in pooled.items()}, seeds)
         for i in range(seeds):
             sub = {k: v[i::seeds][: len(points)] for k, v in per_seed.items()}

@@ -11,7 +11,7 @@ the host:
   curve; the policies of the segment with the lowest mean evaluation cost (over seeds)
   are kept in ``DIR/best/`` (the `agents.checkpoint` format);
 - every new record and evaluation goes to TensorBoard event files in
-  ``DIR/tensorboard/`` (tensorboardX);
+  ``DIR/tensorboard/`` (tensorboardX) and, with `wandb_project`, to Weights & Biases;
 - the train state and the history (metrics, curve, best) are saved by orbax's
   `CheckpointManager` in ``DIR/checkpoints/<records done>/`` (atomic, the last
   `max_to_keep` kept).
@@ -27,6 +27,7 @@ import dataclasses
 import math
 import shutil
 import time
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -34,17 +35,19 @@ from typing import Any
 import jax
 import numpy as np
 
+from sc3jax import devices
 from sc3jax.agents import checkpoint
 from sc3jax.agents.core import broadcast_scenarios, compiled_segment, options_key
 from sc3jax.agents.registry import seed_schemes, spec_of
 from sc3jax.evaluation.evaluate import evaluate
+from sc3jax.files import write_atomic
 from sc3jax.loop.scenario import Scenario
 
 Array = jax.Array
 
 #: Segments of a run when `checkpoint_every` is not given.
 DEFAULT_SEGMENTS = 10
-CHECKPOINTS, TENSORBOARD, BEST = "checkpoints", "tensorboard", "best"
+CHECKPOINTS, TENSORBOARD, BEST, WANDB = "checkpoints", "tensorboard", "best", "wandb"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +60,9 @@ class SegmentPlan:
       eval_seed: seed of the evaluation's draws (fixed for the whole run).
       max_to_keep: saved segments kept on disk.
       tensorboard: write TensorBoard event files.
+      wandb_project: also log to this Weights & Biases project (the `wandb` extra; its
+        files under DIR/wandb, the run resumed with the training; `WANDB_MODE=offline`
+        logs without a network).
     """
 
     checkpoint_every: int = 0
@@ -64,6 +70,7 @@ class SegmentPlan:
     eval_seed: int = 0
     max_to_keep: int = 2
     tensorboard: bool = True
+    wandb_project: str | None = None
 
     def segment_length(self, num_records: int) -> int:
         every = self.checkpoint_every or math.ceil(num_records / DEFAULT_SEGMENTS)
@@ -129,44 +136,50 @@ def train_in_segments(
     spec = spec_of(config)
     total, seeds = spec.num_records(config), int(keys.shape[0])
     length = plan.segment_length(total)
-    scenarios = broadcast_scenarios(scenario, seeds)
+    # the seeds sharded over every visible device (padded copies dropped before saving)
+    mesh = devices.batch_mesh()
+    scenarios = devices.spread(broadcast_scenarios(scenario, seeds), mesh)
     init = jax.jit(jax.vmap(lambda k, s: spec.init_state(k, s, config)))
     segment = compiled_segment(spec.make_step, config, length, True,
                                options_key(compiler_options))  # fmt: skip
     manager = _manager(run_dir, plan)
-    state = init(keys, scenarios)
+    state = init(devices.spread(keys, mesh), scenarios)
     history: dict[str, Any] = {"records": 0, "metrics": {}, "curve": [], "best": None}
     start = manager.latest_step() if resume else None
     if start is not None:
-        items = ocp.args.Composite(state=ocp.args.StandardRestore(checkpoint.with_raw_key(state)),
+        target = checkpoint.with_raw_key(devices.first(state, seeds))
+        items = ocp.args.Composite(state=ocp.args.StandardRestore(target),
                                    history=ocp.args.JsonRestore())  # fmt: skip
         restored = manager.restore(start, args=items)
-        state, history = checkpoint.with_typed_key(restored.state), dict(restored.history)
+        state = devices.spread(checkpoint.with_typed_key(restored.state), mesh)
+        history = dict(restored.history)
     resumed_from = history["records"]
-    writer = _writer(run_dir) if plan.tensorboard else None
+    writers = _writers(run_dir, plan, config)
     clock, clock_records = time.perf_counter(), history["records"]
     while history["records"] < total:
         active = min(length, total - history["records"])
         state, metrics = segment(state, scenarios, np.int32(active))
-        new = {k: np.asarray(v)[:, :active] for k, v in jax.device_get(metrics).items()}
+        new = {k: np.asarray(v)[:seeds, :active] for k, v in devices.to_host(metrics).items()}
         _append(history, new, active)
+        seeds_state = devices.first(state, seeds)
         if plan.eval_episodes:
-            _evaluate_segment(run_dir, history, state, scenario, config, plan)
-        if writer is not None:
-            _log(writer, history, new)
-        items = ocp.args.Composite(state=ocp.args.StandardSave(checkpoint.with_raw_key(state)),
-                                   history=ocp.args.JsonSave(history))  # fmt: skip
+            _evaluate_segment(run_dir, history, seeds_state, scenario, config, plan)
+        _log(writers, history, new)
+        items = ocp.args.Composite(
+            state=ocp.args.StandardSave(checkpoint.with_raw_key(seeds_state)),
+            history=ocp.args.JsonSave(history),
+        )
         manager.save(history["records"], args=items)
         manager.wait_until_finished()
         if progress is not None:
             rate = (history["records"] - clock_records) / max(time.perf_counter() - clock, 1e-9)
             progress(_progress_line(history, total, rate, config))
     manager.close()
-    if writer is not None:
+    for writer in writers:
         writer.close()
     metrics = {k: np.asarray(v) for k, v in history["metrics"].items()}
     best = history["best"]["records"] if history["best"] else None
-    return SegmentedRun(state, metrics, history["curve"], best, resumed_from)
+    return SegmentedRun(devices.first(state, seeds), metrics, history["curve"], best, resumed_from)
 
 
 def _append(history: dict[str, Any], new: dict[str, np.ndarray], active: int) -> None:
@@ -209,29 +222,64 @@ def _save_best(run_dir: Path, state: Any, config: Any, scenario: Scenario) -> No
     shutil.rmtree(old, ignore_errors=True)
 
 
-def _writer(run_dir: Path) -> Any:
-    from tensorboardX import SummaryWriter
+def _writers(run_dir: Path, plan: SegmentPlan, config: Any) -> list[Any]:
+    """The metric sinks of a run, each with tensorboardX's `add_scalar`/`flush`/`close`."""
+    writers: list[Any] = []
+    if plan.tensorboard:
+        from tensorboardX import SummaryWriter
 
-    return SummaryWriter(str(run_dir / TENSORBOARD))
+        writers.append(SummaryWriter(str(run_dir / TENSORBOARD)))
+    if plan.wandb_project is not None:
+        writers.append(_WandbWriter(run_dir, plan.wandb_project, config))
+    return writers
 
 
-def _log(writer: Any, history: dict[str, Any], new: dict[str, np.ndarray]) -> None:
+class _WandbWriter:
+    """A Weights & Biases run behind tensorboardX's writer methods; its id is kept in
+    DIR/wandb/run_id, so that a resumed training continues the same W&B run."""
+
+    def __init__(self, run_dir: Path, project: str, config: Any) -> None:
+        import wandb
+
+        folder = run_dir / WANDB
+        folder.mkdir(parents=True, exist_ok=True)
+        id_file = folder / "run_id"
+        if not id_file.exists():
+            write_atomic(id_file, uuid.uuid4().hex[:12])  # a new W&B run id
+        self._run = wandb.init(project=project, dir=str(run_dir), id=id_file.read_text(),
+                               resume="allow", config=dataclasses.asdict(config))  # fmt: skip
+
+    def add_scalar(self, tag: str, value: float, step: int) -> None:
+        self._run.log({tag: value}, step=step)
+
+    def flush(self) -> None:
+        pass  # wandb sends in the background
+
+    def close(self) -> None:
+        self._run.finish()
+
+
+def _log(writers: list[Any], history: dict[str, Any], new: dict[str, np.ndarray]) -> None:
     """Every new record's metrics (mean over seeds, and per seed when several) at its
-    env-step count, and the segment's evaluation."""
+    env-step count, and the segment's evaluation, in increasing steps (W&B needs that)."""
     steps = new["env_steps"].max(axis=0)
     seeds = new["env_steps"].shape[0]
-    for name, values in new.items():
-        if name == "env_steps":
-            continue
-        for r, step in enumerate(steps.tolist()):
+    scalars: list[tuple[str, float, int]] = []
+    for r, step in enumerate(steps.tolist()):
+        for name, values in new.items():
+            if name == "env_steps":
+                continue
             column = values[:, r].astype(np.float64)
-            writer.add_scalar(f"train/{name}", _nanmean(column), step)
+            scalars.append((f"train/{name}", _nanmean(column), step))
             for i in range(seeds if seeds > 1 else 0):
-                writer.add_scalar(f"train_seed{i}/{name}", float(column[i]), step)
+                scalars.append((f"train_seed{i}/{name}", float(column[i]), step))
     if history["curve"] and history["curve"][-1]["records"] == history["records"]:
         point = history["curve"][-1]
-        writer.add_scalar("eval/cost", point["eval_cost"], point["env_steps"])
-    writer.flush()
+        scalars.append(("eval/cost", point["eval_cost"], point["env_steps"]))
+    for writer in writers:
+        for tag, value, step in scalars:
+            writer.add_scalar(tag, value, step)
+        writer.flush()
 
 
 def _nanmean(values: np.ndarray) -> float:

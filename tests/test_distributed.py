@@ -1,0 +1,144 @@
+"""Beyond one device and one process (sc3jax.devices): train_many and segmented training
+shard their seeds over the devices and match one device; a sweep run as 2 processes
+with jax.distributed (gloo CPU collectives) writes the same CSV as one process with the
+same 2 devices; and the distributed flags are checked before anything starts."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import sc3jax
+from sc3jax import devices
+from sc3jax.cli import main
+
+SWEEP = ["sweep", "--grid", "B_max=40e3,60e3", "--grid", "sigma_w2=0.1,0.5,1.0",
+         "--schemes", "equal", "greedy", "--episodes", "16", "--chunk-size", "4"]  # fmt: skip
+
+
+def _env(device_count: int | None = None) -> dict[str, str]:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env.pop("XLA_FLAGS", None)
+    if device_count is not None:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={device_count}"
+    return env
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        return sock.getsockname()[1]
+
+
+def test_pad_spread_and_first_round_trip_on_the_visible_devices():
+    tree = {"x": np.arange(5.0), "y": np.ones((5, 2))}
+    padded = devices.pad_leading(tree, 8)
+    np.testing.assert_array_equal(padded["x"], [0, 1, 2, 3, 4, 4, 4, 4])
+    mesh = devices.batch_mesh()
+    spread = devices.spread(tree, mesh)
+    assert spread["x"].shape[0] == devices.padded_size(5, mesh)
+    assert spread["x"].sharding.spec == jax.sharding.PartitionSpec(devices.AXIS)
+    back = devices.to_host(devices.first(spread, 5))
+    np.testing.assert_array_equal(back["x"], tree["x"])
+    assert devices.is_primary() and devices.primary_says(True) and not devices.primary_says(False)
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--coordinator", "localhost:1234"], "give all three or none"),
+        (["--coordinator", "localhost", "--num-processes", "2", "--process-id", "0"],
+         "--coordinator: must be HOST:PORT"),
+        (["--coordinator", "h:70000", "--num-processes", "2", "--process-id", "0"],
+         "--coordinator: must be HOST:PORT"),
+        (["--coordinator", "h:1234", "--num-processes", "0", "--process-id", "0"],
+         "--num-processes: must be an integer >= 1"),
+        (["--coordinator", "h:1234", "--num-processes", "2", "--process-id", "2"],
+         r"--process-id: must be an integer in \[0, 1\]"),
+    ],
+)  # fmt: skip
+def test_bad_distributed_flags_are_one_line_and_exit_2(flags, message, tmp_path, capsys):
+    assert main([*SWEEP, "--out", str(tmp_path / "out"), *flags]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("sc3jax: error: ")
+    assert re.search(message, err), err
+    assert not (tmp_path / "out").exists()  # refused before anything was computed
+
+
+def test_initialize_distributed_refuses_bad_arguments_before_jax_starts():
+    for args in [("localhost:", 2, 0), ("localhost:8", True, 0), ("localhost:8", 2, -1)]:
+        with pytest.raises(ValueError, match="--"):
+            sc3jax.initialize_distributed(*args)
+
+
+_SEEDS_SCRIPT = textwrap.dedent("""
+    import json, sys, tempfile, sc3jax
+    sc3jax.configure_cpu(devices=int(sys.argv[1]))
+    import jax, numpy as np
+    from sc3jax import agents, devices
+    from sc3jax.agents import core, ppo
+    from sc3jax.evaluation import trainer
+    from sc3jax.loop import scenario as sc
+    config = ppo.PPOConfig(total_steps=5 * 128, num_envs=4, num_steps=32, minibatch_size=64,
+                           epochs=2)
+    scenario = sc.paper_scenario(B_max=40e3, horizon=20)
+    keys = jax.random.split(jax.random.key(3), 3)  # 3 seeds: padded to 4 on 2 devices
+    options = core.options_key(core.FAST_COMPILE)
+    program = core.compiled_train(agents.spec_of(config).make_train, config, True, options)
+    placed = devices.spread((keys, core.broadcast_scenarios(scenario, 3)), devices.batch_mesh())
+    shards = [s.data.shape[0] for s in jax.tree.leaves(program(*placed))[0].addressable_shards]
+    _, metrics = agents.train_many(keys, scenario, config, compiler_options=core.FAST_COMPILE)
+    plan = trainer.SegmentPlan(checkpoint_every=2, eval_episodes=8, eval_seed=5,
+                               tensorboard=False)
+    run = trainer.train_in_segments(tempfile.mkdtemp(), keys, scenario, config, plan,
+                                    compiler_options=core.FAST_COMPILE)
+    print(json.dumps({"shards": shards, "many": np.asarray(metrics["cost"]).tolist(),
+                      "segments": run.metrics["cost"].tolist(), "curve": run.curve}))
+""")
+
+
+@pytest.mark.slow  # two fresh interpreters, each compiling PPO twice
+def test_seeds_are_sharded_over_two_devices_and_match_one_device():
+    out = {}
+    for count in (1, 2):
+        done = subprocess.run([sys.executable, "-c", _SEEDS_SCRIPT, str(count)], env=_env(),
+                              capture_output=True, text=True, check=True)  # fmt: skip
+        out[count] = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out[1]["shards"] == [3] and out[2]["shards"] == [2, 2]  # 2 devices: 3 seeds + 1 copy
+    for name in ("many", "segments"):  # per-device batches of 2 vs 4: float32 rounding only
+        assert np.shape(out[2][name]) == (3, 5)
+        np.testing.assert_allclose(out[2][name], out[1][name], rtol=1e-5, err_msg=name)
+    for one, two in zip(out[1]["curve"], out[2]["curve"], strict=True):
+        assert one["records"] == two["records"]
+        np.testing.assert_allclose(two["eval_cost_seeds"], one["eval_cost_seeds"], rtol=1e-5)
+
+
+@pytest.mark.slow  # three interpreters, each compiling the sweep
+def test_a_sweep_as_two_processes_writes_the_csv_of_one_process(tmp_path: Path):
+    command = [sys.executable, "-m", "sc3jax", *SWEEP]
+    one = subprocess.run([*command, "--out", str(tmp_path / "one")], env=_env(2),
+                         capture_output=True, text=True)  # fmt: skip
+    assert one.returncode == 0, one.stderr[-2000:]
+    flags = ["--out", str(tmp_path / "two"), "--coordinator", f"localhost:{_free_port()}",
+             "--num-processes", "2"]  # fmt: skip
+    workers = [subprocess.Popen([*command, *flags, "--process-id", str(i)], env=_env(1),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+               for i in (1, 0)]  # fmt: skip
+    for worker in workers:
+        _, err = worker.communicate(timeout=600)
+        assert worker.returncode == 0, err[-2000:]
+    expected = (tmp_path / "one" / "results.csv").read_text()
+    assert (tmp_path / "two" / "results.csv").read_text() == expected
+    assert len(expected.splitlines()) == 1 + 12  # header, 6 points x 2 schemes
+    chunks = sorted(p.name for p in (tmp_path / "two" / "chunks").iterdir())
+    assert chunks == ["chunk_0000.json", "chunk_0001.json"]  # written once, by process 0
