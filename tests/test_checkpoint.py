@@ -70,7 +70,10 @@ def _actions(state, config, obs):
     return np.asarray(_act(state, config, obs))
 
 
-@pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
+# PPO in the fast tier; SAC and TD3 (the same save/load code, other templates) in the slow one
+@pytest.mark.parametrize(
+    "algo", ["ppo", *(pytest.param(a, marks=pytest.mark.slow) for a in ("sac", "td3"))]
+)
 def test_round_trip(tmp_path, scenario, obs, algo):
     config = CONFIGS[algo]
     state = _perturbed(agents.get_agent(algo).init_state(jax.random.key(1), scenario, config), 1)

@@ -97,7 +97,13 @@ def test_orthogonal_init_gains_and_zero_biases(network):
     assert np.abs(p["actor"]["out"]["kernel"]).max() < 0.01
 
 
-@pytest.mark.parametrize("shape", [(4, 64), (64, 64), (64, 1), (10, 64), (192, 64), (3, 2)])
+#: A wide kernel and a column in the fast tier, the other shapes in the slow one (each
+#: shape is a compilation of both initializers).
+_SLOW_SHAPES = [pytest.param(shape, marks=pytest.mark.slow)
+                for shape in [(64, 64), (10, 64), (192, 64), (3, 2)]]  # fmt: skip
+
+
+@pytest.mark.parametrize("shape", [(4, 64), (64, 1), *_SLOW_SHAPES])
 def test_orthogonal_matches_jax_initializer(shape):
     """Same key, same matrix as jax.nn.initializers.orthogonal (unique QR with diag R > 0),
     and orthonormal columns (rows, for a wide kernel) to float32 rounding."""

@@ -214,7 +214,7 @@ def _check_allocator_is_the_scheme(alloc, state, config, s):
     return outs
 
 
-@pytest.mark.parametrize("algo", ["sac", pytest.param("td3", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("algo", [pytest.param(a, marks=pytest.mark.slow) for a in ("sac", "td3")])
 def test_offpolicy_allocator(algo, setup):
     """OnlineAllocator for SAC and TD3: the deterministic actor's eq. B_k allocation."""
     s = setup[0]

@@ -43,6 +43,7 @@ def test_pooled_result_is_averaged_per_episode(results):
     np.testing.assert_allclose(d.diff_mean, expected.astype(np.float64).mean(), rtol=1e-6)
 
 
+@pytest.mark.slow  # compiles evaluations of other lengths
 def test_misaligned_episodes_are_refused(results):
     scenario = paper_scenario(B_max=60e3)
     short = evaluate(scenario, "equal", jax.random.PRNGKey(11), episodes=150)

@@ -45,6 +45,7 @@ def _states(key, s, n, steps=3):
 # --------------------------------------------------------------------------- planning
 
 
+@pytest.mark.slow  # float64 compilations of the recursion and the filter (planning: mpc's tests)
 def test_posterior_matches_the_filter_and_is_finite_for_silent_sensors(x64):
     s = paper_scenario(B_max=50e3)
     states = _states(jax.random.PRNGKey(0), s, 16)
@@ -174,6 +175,7 @@ def test_mpc_never_worse_than_its_greedy_start_and_meets_the_budget():
 # --------------------------------------------------------------------------- episodes
 
 
+@pytest.mark.slow  # compiles three episodes (the episode runner: every evaluation)
 def test_channel_sequence_is_the_one_the_environment_draws():
     s = paper_scenario(B_max=50e3, horizon=12)
     for seed in range(3):
@@ -215,6 +217,20 @@ def test_prescient_is_below_every_start_on_every_episode(B_max, agent):
     np.testing.assert_allclose(f_starts[:, 0] / SHORT, exp, rtol=2e-4)
 
 
+def test_prescient_plan_is_below_its_start_and_meets_the_budget():
+    """The bound's mirror descent from the equal allocation, on a tiny case (a 4-cycle
+    plan on two sensors): never above its start on any episode, within the budget."""
+    s = _two_sensors(B_max=15e3, horizon=4)
+    bound = Prescient(starts=("equal",), iterations=3, descents=1)
+    keys = jax.random.split(jax.random.PRNGKey(12), 4)
+    B, f, f_starts = jax.jit(jax.vmap(bound.plan, in_axes=(None, 0, None)))((), keys, s)
+    assert f_starts.shape == (4, 1) and np.all(np.isfinite(f))
+    assert np.all(f <= f_starts[:, 0] * (1 + 1e-6)) and np.any(f < f_starts[:, 0] * (1 - 1e-3))
+    B = np.asarray(B, np.float64)
+    assert B.shape == (4, 4, 2) and np.all(B >= 0)
+    assert np.all(B.sum(-1) <= float(s.B_max) * (1 + 1e-5))
+
+
 @pytest.mark.slow  # compiles a bound's plan, its evaluation and the replay
 def test_prescient_replay_reproduces_its_objective():
     s = _two_sensors(B_max=15e3, horizon=SHORT)
@@ -236,6 +252,7 @@ def test_prescient_replay_reproduces_its_objective():
     assert d.episodes == 8 and np.isfinite(d.diff_mean)
 
 
+@pytest.mark.slow  # compiles a bound's evaluation with three starts and each start alone
 def test_prescient_start_episodes_are_the_start_schemes_own_evaluation():
     s = _two_sensors(B_max=15e3, horizon=SHORT)
     extra = (schemes.bind("sensing", "x"), schemes.bind("communication", "x"))

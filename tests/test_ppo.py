@@ -201,6 +201,7 @@ def test_ppo_loss_matches_hand_computation(x64):
 # --------------------------------------------------------------------------- rollouts
 
 
+@pytest.mark.slow  # compiles a rollout on its own (the trainer's rollout: test_train_shapes)
 def test_rollout(small_scenario):
     """Log-prob of the unclipped sample, the env sees the clipped action, auto-reset and
     truncation flags, the expected reward with its scale, running observation stats."""
@@ -314,6 +315,7 @@ def test_vmap_over_seeds_and_scenarios_equals_separate_runs(tiny_train):
         agents.train_many(keys[:2], sc.stack(scenarios), TINY)
 
 
+@pytest.mark.slow  # compiles the batched trainer (trace counts)
 def test_train_and_train_many_compile_once_per_config(small_scenario, tiny_train):
     """agents.train / train_many called again with the same config and shapes reuse the
     compiled program: a hit of core.compiled_train's cache, no new executable in the jitted

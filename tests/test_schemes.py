@@ -216,7 +216,7 @@ def test_weak_channels_leave_budget_unspent(x64):
         pytest.param("paper", None, marks=pytest.mark.slow),
         # above MAX_UNROLLED_SENSORS: the n×n square-root form
         pytest.param("k10", None, marks=pytest.mark.slow),
-        ("paper", 16),
+        pytest.param("paper", 16, marks=pytest.mark.slow),
     ],
     ids=["K4n4", "K10n10", "K16n4"],
 )

@@ -31,7 +31,7 @@ def test_trains_and_acts(small_scenario):
     """A tiny run: metrics per logging cycle, finite losses once training started, the
     gradient-step count, a full buffer; the deterministic actor is a valid allocation."""
     config = TINY
-    state, metrics = agents.train(jax.random.key(0), small_scenario, config)
+    state, metrics = agents.train(jax.random.key(0), small_scenario, config, agents.FAST_COMPILE)
     assert metrics["cost"].shape == (config.num_cycles,)
     np.testing.assert_array_equal(np.asarray(metrics["env_steps"]), [100, 200])
     # every cycle has actor updates (every policy_delay-th step): the skipped steps' NaN

@@ -166,6 +166,7 @@ def test_wandb_offline_run_holds_every_metric(full_run, tmp_path, keys, scenario
     np.testing.assert_allclose(curve, [p["eval_cost"] for p in run.curve], rtol=1e-6)
 
 
+@pytest.mark.slow  # loads best/ and compiles its evaluation
 def test_best_holds_the_policies_of_the_lowest_evaluation(full_run, scenario):
     """best/ evaluated again on the run's evaluation draws gives the curve's minimum, at
     the curve's best record count."""
