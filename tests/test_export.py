@@ -130,10 +130,7 @@ def _spread_offpolicy(state, scale=100.0):
 
 @pytest.mark.parametrize(
     ("algo", "output"),
-    [
-        pytest.param(*case, marks=pytest.mark.slow)
-        for case in [("sac", "tanh_mean"), ("td3", "tanh")]
-    ],
+    [("sac", "tanh_mean"), pytest.param("td3", "tanh", marks=pytest.mark.slow)],
 )
 def test_numpy_actor_matches_offpolicy_actor(tmp_path, scenario, algo, output):
     """SAC (tanh of the Gaussian mean) and TD3 (tanh of the actor): the NumPy forward pass
