@@ -59,8 +59,9 @@ def spread(tree: Any, mesh: Mesh) -> Any:
 
 
 def first(tree: Any, size: int) -> Any:
-    """The first `size` entries of every leaf's leading axis (drops `spread`'s padding)."""
-    return jax.tree.map(lambda leaf: leaf[:size], tree)
+    """The first `size` entries of every leaf's leading axis (drops `spread`'s padding;
+    a leaf of that length already is returned as it is, not copied)."""
+    return jax.tree.map(lambda leaf: leaf if leaf.shape[0] == size else leaf[:size], tree)
 
 
 def to_host(tree: Any) -> Any:
