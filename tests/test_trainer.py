@@ -250,3 +250,23 @@ def test_evaluate_checkpoint_reproduces_the_curve_at_best(full_run, tmp_path, ca
     for i, cost in enumerate(point["eval_cost_seeds"]):
         assert results[f"drl_seed{i}"]["cost_mean"] == pytest.approx(cost, rel=1e-6)
     assert set(results) == {"drl", "drl_seed0", "drl_seed1", "equal"}
+
+
+def test_bad_wandb_flags_are_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    from sc3jax.cli import main
+
+    real_find_spec = importlib.util.find_spec
+
+    def find_spec(name, *args):  # as if the wandb extra were not installed
+        return None if name == "wandb" else real_find_spec(name, *args)
+
+    monkeypatch.setattr(importlib.util, "find_spec", find_spec)
+    for project, message in ((" ", "--wandb: give a project name"),
+                             ("p", "--wandb: needs the wandb package")):  # fmt: skip
+        assert main(["train", "--wandb", project, "--out", str(tmp_path / "run")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith("sc3jax: error: ")
+        assert message in err
+    assert not (tmp_path / "run").exists()  # refused before anything was written
