@@ -91,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                          batch_size=args.batch_size, seeds=1, episodes=args.episodes,
                          seed=args.seed, eval_seed=0,
                          on_batch=lambda step, done: print(
-                             f"step {step + 1}/{args.batches}: best so far "
+                             f"step {step + 1}/{args.batches}: best of this step "
                              f"{min(t['cost'] for t in done):.4g}", flush=True))  # fmt: skip
     best = result.best
     print(f"search winner (trial {best['number']}, cost {best['cost']:.4g} on the search's "
