@@ -11,7 +11,8 @@
 2. The search's costs are selection-biased, so the winner and `tuned` are then trained
    on `--final-seeds` fresh seeds (the search's seed + 1000) and evaluated on
    `--final-episodes` fresh draws (eval seed 1), with the paired difference (winner −
-   tuned, per episode, seeds averaged; 95% CI) and its verdict.
+   tuned over the seed × episode pairs: seed i of each on the same draws; 95% CI) and
+   its verdict.
 Writes tune_ppo.{json,csv} (every trial; the final comparison) to DIR (runs/tune_ppo).
 """
 
