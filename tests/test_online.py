@@ -148,7 +148,9 @@ def test_info_matches_the_functional_update(setup):
         assert set(alloc.info) == set(ref)
         for k, v in ref.items():
             assert alloc.info[k].shape == np.shape(v), k
-            np.testing.assert_allclose(alloc.info[k], v, rtol=1e-6, atol=1e-9, err_msg=k)
+            # update_fn op by op vs the allocator's jitted cycle: float32 rounding (1.4e-6
+            # relative seen on jax 0.9.2 for x_post)
+            np.testing.assert_allclose(alloc.info[k], v, rtol=1e-5, atol=1e-9, err_msg=k)
     assert alloc.info["precision"][1] == 0.0  # the missing reading
 
 
