@@ -53,7 +53,11 @@ def initialize_distributed(coordinator: str, num_processes: int, process_id: int
                          f"got {coordinator!r}")  # fmt: skip
     if isinstance(num_processes, bool) or not isinstance(num_processes, int) or num_processes < 1:
         raise ValueError(f"--num-processes: must be an integer >= 1, got {num_processes!r}")
-    if not isinstance(process_id, int) or not 0 <= process_id < num_processes:
+    if (
+        isinstance(process_id, bool)
+        or not isinstance(process_id, int)
+        or not (0 <= process_id < num_processes)
+    ):
         raise ValueError(f"--process-id: must be an integer in [0, {num_processes - 1}], "
                          f"got {process_id!r}")  # fmt: skip
     import jax  # here, not at the top: configure_cpu must run before jax is imported

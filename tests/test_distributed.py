@@ -76,7 +76,8 @@ def test_bad_distributed_flags_are_one_line_and_exit_2(flags, message, tmp_path,
 
 
 def test_initialize_distributed_refuses_bad_arguments_before_jax_starts():
-    for args in [("localhost:", 2, 0), ("localhost:8", True, 0), ("localhost:8", 2, -1)]:
+    for args in [("localhost:", 2, 0), ("localhost:8", True, 0), ("localhost:8", 2, -1),
+                 ("localhost:8", 2, True)]:  # fmt: skip
         with pytest.raises(ValueError, match="--"):
             sc3jax.initialize_distributed(*args)
 

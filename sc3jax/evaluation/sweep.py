@@ -26,7 +26,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh
 
 from sc3jax import agents, devices
 from sc3jax.evaluation.evaluate import (
@@ -152,11 +151,6 @@ def _pad(points: list, size: int) -> list:
     return points + [points[-1]] * (size - len(points))
 
 
-def shard_stack(scenarios: Sequence[Scenario], mesh: Mesh) -> Scenario:
-    """Stack scenarios and place the leading (grid) axis across the mesh."""
-    return devices.shard_leading(stack(list(scenarios)), mesh)
-
-
 def _rows(points: list[dict], scheme: str, summary: dict[str, np.ndarray], seeds: int) -> list:
     rows = []
     for i, point in enumerate(points):
@@ -251,7 +245,7 @@ def run_sweep(
         chunk_points = points[c * chunk_size : (c + 1) * chunk_size]
         chunk_scn = scenarios[c * chunk_size : (c + 1) * chunk_size]
         padded = _pad(chunk_scn, chunk_size)
-        stacked = shard_stack(padded, mesh)
+        stacked = devices.shard_leading(stack(padded), mesh)  # the grid axis over the devices
         chunk_rows, costs = [], {}
         if drl is not None:
             drl_rows, drl_costs = drl(chunk_points, stacked, key, bounds)
