@@ -279,6 +279,7 @@ def _agent_config(args: argparse.Namespace) -> Any:
     """The config of agent `--algo`: its defaults, `--preset`, then every given field flag.
 
     A flag that is no field of that agent's config is an error naming the flag."""
+    _resolve_agent(args)
     spec = agents.get_agent(args.algo)
     fields = {f.name for f in dataclasses.fields(spec.config_type)}
     given = {k[len(_FIELD_DEST):]: v for k, v in vars(args).items()
@@ -300,6 +301,22 @@ TRAIN_OUTPUTS = ("checkpoints", "tensorboard", "wandb", "best", "best.new", "bes
                  RUN_FILE)  # fmt: skip
 
 
+def _resolve_agent(args: argparse.Namespace) -> None:
+    """Fill in --algo and --preset where they were left out (`agents.default_agent_for`,
+    the agent's `default_preset`)."""
+    if not hasattr(args, "algo"):
+        return
+    if args.algo is None:
+        args.algo = agents.default_agent_for(args.preset)
+    if args.preset is None:
+        args.preset = agents.get_agent(args.algo).default_preset
+
+
+#: The agent and preset a train run whose run.json names neither was trained with (the
+#: defaults before "apg" became the default agent).
+LEGACY_AGENT = ("--algo", "ppo", "--preset", "tuned")
+
+
 def _resumed_args(args: argparse.Namespace) -> argparse.Namespace:
     """`train --resume DIR`: the run's own command line from DIR/run.json (every setting
     comes from there, so any other flag given beside --resume is refused)."""
@@ -317,7 +334,10 @@ def _resumed_args(args: argparse.Namespace) -> argparse.Namespace:
         raise ValueError(f"--resume {args.resume}: no {RUN_FILE} (not a train run)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
         raise ValueError(f"--resume {args.resume}: {RUN_FILE} is not a train run file") from None
+    if "--algo" not in argv and not any(a.startswith("--algo=") for a in argv):
+        argv = [*argv, *LEGACY_AGENT]
     resumed = build_parser().parse_args(argv)
+    _resolve_agent(resumed)
     resumed.out, resumed.resume, resumed.argv = args.resume, args.resume, argv
     resumed.quiet = resumed.quiet or args.quiet
     return resumed
@@ -352,7 +372,10 @@ def _fresh_run_dir(args: argparse.Namespace) -> Path:
         elif target.exists():
             target.unlink()
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / RUN_FILE, json_text({"argv": args.argv, "versions": versions()}))
+    # the agent and preset written out, so that a later change of the defaults cannot
+    # change what --resume continues
+    argv = [*args.argv, "--algo", args.algo, "--preset", args.preset]
+    write_atomic(out / RUN_FILE, json_text({"argv": argv, "versions": versions()}))
     return out
 
 
@@ -586,13 +609,14 @@ def _number_or_text(text: str) -> Any:
 def _add_agent_args(p: argparse.ArgumentParser) -> None:
     """--algo, --preset and one flag per field of every registered agent's config."""
     presets = sorted({name for spec in agents.AGENTS.values() for name in spec.presets})
-    p.add_argument("--algo", default="ppo", choices=list(agents.AGENTS),
-                   help="the agent to train (default: %(default)s)")  # fmt: skip
-    p.add_argument("--preset", default=agents.ppo.DEFAULT_PRESET, choices=presets,
+    p.add_argument("--algo", default=None, choices=list(agents.AGENTS),
+                   help=f"the agent to train (default: {agents.DEFAULT_AGENT}, the best "
+                        "learned allocator; with only --preset paper or tuned: ppo)")  # fmt: skip
+    p.add_argument("--preset", default=None, choices=presets,
                    help="named settings of the agent (ppo: paper = the paper's settings "
                         "exactly, tuned = + expected-cost reward, reward scale 0.1, "
-                        "observation normalisation; sac/td3: sb3, tuned) "
-                        "(default: %(default)s)")  # fmt: skip
+                        "observation normalisation; sac/td3: sb3, tuned; apg: default) "
+                        "(default: the agent's own: ppo, sac, td3 tuned; apg default)")  # fmt: skip
     group = p.add_argument_group("agent settings (each applies to the agents named)")
     owners: dict[str, list[tuple[str, Any]]] = {}
     for spec in agents.AGENTS.values():
@@ -747,6 +771,7 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         _check_seeds(args)
+        _resolve_agent(args)
         return args.func(args)
     except ValueError as err:  # bad input: a clear message, no traceback
         print(f"sc3jax: error: {err}", file=sys.stderr)

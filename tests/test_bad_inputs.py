@@ -23,7 +23,7 @@ from sc3jax.cli import main
 from sc3jax.loop.scenario import paper_scenario
 
 Argv = Callable[[Path], list[str]]
-TINY = ["--total-steps", "256", "--num-steps", "128", "--minibatch-size", "64"]
+TINY = ["--algo", "ppo", "--total-steps", "256", "--num-steps", "128", "--minibatch-size", "64"]
 
 
 def _file(name: str, content: str | bytes) -> Callable[[Path], str]:

@@ -7,7 +7,16 @@ import json
 import pytest
 
 from sc3jax import schemes
-from sc3jax.cli import _list, _parse_grid, _scheme_list, build_parser, main
+from sc3jax.cli import (
+    _fresh_run_dir,
+    _list,
+    _parse_grid,
+    _resolve_agent,
+    _resumed_args,
+    _scheme_list,
+    build_parser,
+    main,
+)
 from sc3jax.evaluation import RESULT_KEYS
 
 
@@ -114,8 +123,10 @@ def test_agent_flags_build_the_config():
     config = _agent_config(args)
     assert type(config).__name__ == "TD3Config"
     assert (config.policy_delay, config.learning_rate, config.reward) == (3, 5e-4, "expected")
-    args = parser.parse_args(["train", "--no-normalize-obs", "--ent-coef", "0.01"])
-    config = _agent_config(args)  # ppo, tuned by default
+    assert type(_agent_config(parser.parse_args(["train"]))).__name__ == "APGConfig"
+    args = parser.parse_args(["train", "--preset", "tuned", "--no-normalize-obs",
+                              "--ent-coef", "0.01"])  # fmt: skip
+    config = _agent_config(args)  # only a preset named: the first agent that has it, ppo
     assert type(config).__name__ == "PPOConfig" and config.reward == "expected"
     assert config.normalize_obs is False and config.ent_coef == 0.01
     args = parser.parse_args(["train", "--algo", "sac", "--ent-coef", "0.2"])
@@ -172,3 +183,22 @@ def test_train_writes_checkpoint_metrics_and_evaluation(tmp_path, capsys, algo):
     assert main([*argv, "--overwrite", "--eval-seed", "1"]) == 0
     assert json.loads((out / "evaluation.json").read_text())["config"]["eval_seed"] == 1
     assert not [p for p in out.rglob("*") if ".tmp" in p.name]
+
+
+def test_run_file_names_the_agent_so_resume_survives_a_change_of_defaults(tmp_path):
+    """A new run's run.json spells out --algo and --preset (here the defaults: apg,
+    default); a run.json of a run that named neither resumes as the old default, PPO tuned."""
+    argv = ["train", "--out", str(tmp_path / "new")]
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    _resolve_agent(args)
+    saved = json.loads((_fresh_run_dir(args) / "run.json").read_text())["argv"]
+    assert saved[-4:] == ["--algo", "apg", "--preset", "default"]
+    old = tmp_path / "old"
+    old.mkdir()
+    legacy = ["train", "--total-steps", "256", "--num-steps", "128", "--out", str(old)]
+    (old / "run.json").write_text(json.dumps({"argv": legacy}))
+    args = build_parser().parse_args(["train", "--resume", str(old)])
+    args.argv = ["train", "--resume", str(old)]
+    resumed = _resumed_args(args)
+    assert (resumed.algo, resumed.preset) == ("ppo", "tuned")

@@ -56,9 +56,9 @@ def test_killed_train_leaves_nothing_half_written_and_reruns(tmp_path, delay):
     from sc3jax.agents import checkpoint
 
     out = tmp_path / "run"
-    argv = [*CLI, "train", "--total-steps", "512", "--num-steps", "128", "--minibatch-size",
-            "64", "--epochs", "1", "--episodes", "4", "--baselines", "equal", "--quiet",
-            "--out", str(out)]  # fmt: skip
+    argv = [*CLI, "train", "--algo", "ppo", "--total-steps", "512", "--num-steps", "128",
+            "--minibatch-size", "64", "--epochs", "1", "--episodes", "4", "--baselines", "equal",
+            "--quiet", "--out", str(out)]  # fmt: skip
     deadline = time.monotonic() + delay
     _kill_when(argv, lambda: time.monotonic() > deadline)
     for path in _final_files(out):

@@ -87,18 +87,30 @@ def test_bind():
 
 
 def test_registered_agents():
-    assert tuple(agents.AGENTS) == ("ppo", "sac", "td3")
+    assert tuple(agents.AGENTS) == ("apg", "ppo", "sac", "td3")
     for name, config_type in (("ppo", agents.PPOConfig), ("sac", agents.SACConfig),
-                              ("td3", agents.TD3Config)):  # fmt: skip
+                              ("td3", agents.TD3Config), ("apg", agents.APGConfig)):  # fmt: skip
         spec = agents.get_agent(name)
         assert spec.name == name and spec.config_type is config_type
         assert agents.spec_of(config_type()) is spec
 
 
+def test_default_agent_and_presets():
+    """`sc3jax train` with nothing named trains the default agent with its own preset; a
+    preset only another agent has picks that agent (paper → the paper's PPO)."""
+    assert agents.default_agent_for(None) == agents.DEFAULT_AGENT == "apg"
+    assert agents.default_agent_for("paper") == "ppo"
+    assert agents.default_agent_for("sb3") == "sac"
+    for spec in agents.AGENTS.values():
+        assert spec.default_preset in spec.presets
+    with pytest.raises(ValueError, match="no agent has preset 'fast'"):
+        agents.default_agent_for("fast")
+
+
 def test_unknown_agent_lists_the_names():
     with pytest.raises(ValueError) as err:
         agents.get_agent("dqn")
-    assert "dqn" in str(err.value) and all(n in str(err.value) for n in ("ppo", "sac", "td3"))
+    assert "dqn" in str(err.value) and all(n in str(err.value) for n in agents.AGENTS)
     with pytest.raises(TypeError, match="dict"):
         agents.spec_of({"total_steps": 10})
     with pytest.raises(ValueError, match="registered already"):

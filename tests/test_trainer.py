@@ -189,8 +189,8 @@ def test_plan_segment_length():
 
 # --------------------------------------------------------------------------- slow: the CLI
 
-TRAIN_FLAGS = ["train", "--total-steps", "1280", "--num-envs", "4", "--num-steps", "32",
-               "--minibatch-size", "64", "--epochs", "2", "--episodes", "16",
+TRAIN_FLAGS = ["train", "--algo", "ppo", "--total-steps", "1280", "--num-envs", "4",
+               "--num-steps", "32", "--minibatch-size", "64", "--epochs", "2", "--episodes", "16",
                "--baselines", "equal", "--checkpoint-every", "1", "--eval-episodes", "8",
                "--quiet"]  # fmt: skip
 

@@ -5,20 +5,24 @@
     state, metrics = agents.train(key, scenario, config)    # any registered agent
     bound = agents.as_scheme(state, config)                 # evaluate it like a scheme
 
-Registered agents: "ppo" (`agents.ppo`), "sac" (`agents.sac`), "td3" (`agents.td3`). A
+Registered agents: "ppo" (`agents.ppo`), "sac" (`agents.sac`), "td3" (`agents.td3`), "apg"
+(`agents.apg`, analytic gradients through the expected-cost recursion). A
 new agent is a new module that builds an `AgentSpec` and calls `register_agent`.
 """
 
-from sc3jax.agents import checkpoint, core, networks, offpolicy, ppo, sac, td3
+from sc3jax.agents import apg, checkpoint, core, networks, offpolicy, ppo, sac, td3
+from sc3jax.agents.apg import APGConfig
 from sc3jax.agents.core import FAST_COMPILE
 from sc3jax.agents.ppo import PPOConfig
 from sc3jax.agents.registry import (
     AGENTS,
+    DEFAULT_AGENT,
     AgentPolicy,
     AgentSpec,
     action_map_of,
     agent_scheme,
     as_scheme,
+    default_agent_for,
     get_agent,
     make_actor,
     make_config,
@@ -35,6 +39,8 @@ from sc3jax.agents.td3 import TD3Config
 
 __all__ = [
     "AGENTS",
+    "APGConfig",
+    "DEFAULT_AGENT",
     "FAST_COMPILE",
     "AgentPolicy",
     "AgentSpec",
@@ -43,6 +49,8 @@ __all__ = [
     "TD3Config",
     "action_map_of",
     "agent_scheme",
+    "default_agent_for",
+    "apg",
     "as_scheme",
     "checkpoint",
     "core",

@@ -139,6 +139,26 @@ def report_progress(
           f"mean cost {float(np.nanmean(cost)):.4g}", flush=True)  # fmt: skip
 
 
+def report_every(tag: str, update: Array, metrics: dict[str, Array], config: Any) -> None:
+    """Inside a trainer's step: `report_progress` after every `config.progress_every`-th
+    update and after the last (`config.num_updates`); nothing when progress_every is 0."""
+    if not config.progress_every:
+        return
+    jax.lax.cond(
+        (update % config.progress_every == 0) | (update == config.num_updates),
+        lambda: jax.debug.callback(
+            report_progress,
+            tag,
+            update,
+            metrics["env_steps"],
+            metrics["cost"],
+            config.progress_every,
+            config.total_steps,
+        ),  # fmt: skip
+        lambda: None,
+    )
+
+
 # --------------------------------------------------------------------------- compile cache
 
 

@@ -421,5 +421,6 @@ def register_algorithm(
             num_records=lambda config: config.num_cycles,
             policy_params=lambda state: state.learner.actor_params,
             policy_action=algorithm.policy_action,
+            default_preset="tuned",
         )
     )

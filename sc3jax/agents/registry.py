@@ -49,6 +49,8 @@ class AgentSpec:
       action_type: config -> the action map's name ("allocation" or "scheduling").
       traceable: the config's float fields that may be traced (`train_many`'s
         `hyperparameters`): used only in arithmetic, never in Python control flow.
+      default_preset: the preset `sc3jax train --algo NAME` uses when none is given
+        ("" for the config's defaults).
     """
 
     name: str
@@ -62,9 +64,13 @@ class AgentSpec:
     policy_action: Callable[[Any, Observation, Any], Array]
     action_type: Callable[[Any], str] = lambda config: "allocation"  # noqa: E731
     traceable: tuple[str, ...] = ()
+    default_preset: str = ""
 
 
 AGENTS: dict[str, AgentSpec] = {}
+#: The agent `sc3jax train` and `sc3jax sweep` train unless told otherwise: the best
+#: learned allocator measured (README "Results", experiments/best_learned.py).
+DEFAULT_AGENT = "apg"
 
 
 def register_agent(spec: AgentSpec) -> AgentSpec:
@@ -81,6 +87,18 @@ def get_agent(name: str) -> AgentSpec:
         return AGENTS[name]
     except KeyError:
         raise ValueError(f"algo: unknown agent {name!r}; known agents are {list(AGENTS)}") from None
+
+
+def default_agent_for(preset: str | None) -> str:
+    """The agent to train when only a preset (or nothing) is named: `DEFAULT_AGENT`,
+    unless it lacks that preset, then the first registered agent that has it
+    ("paper" → "ppo", the paper's agent)."""
+    if not preset or preset in get_agent(DEFAULT_AGENT).presets:
+        return DEFAULT_AGENT
+    for spec in AGENTS.values():
+        if preset in spec.presets:
+            return spec.name
+    raise ValueError(f"preset: no agent has preset {preset!r}")
 
 
 def spec_of(config: Any) -> AgentSpec:

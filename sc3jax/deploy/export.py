@@ -2,10 +2,10 @@
 
 Only the actor is deployed at the hub (paper §III-E): `export_actor_npz` writes
 what the deterministic policy of any registered agent needs (PPO: clip(μ(o), −1, 1)
-or the schedule mask μ(o) > 0; SAC: tanh(μ(o)); TD3: the actor's tanh output), and
+or the schedule mask μ(o) > 0; SAC: tanh(μ(o)); TD3 and APG: the actor's tanh output), and
 nothing else (no critic, no ``log_std``, no optimiser state):
 
-    meta/agent         "ppo", "sac" or "td3" (0-d unicode array)
+    meta/agent         "ppo", "sac", "td3" or "apg" (0-d unicode array)
     meta/network       "three_path" or "mlp"
     meta/trunk         prefix of the three-path layers ("" for PPO, "trunk/" otherwise)
     meta/head          name of the actor head ("actor" for PPO, "head" otherwise)
@@ -51,10 +51,10 @@ _PPO_MODULES = {
     "three_path": ("path_channel", "path_xhat", "path_cov", "merge", "residual", "actor"),
     "mlp": ("actor",),
 }
-#: The off-policy actor (`agents.offpolicy.Actor`): a three-path trunk and a head.
+#: The off-policy actor (`agents.offpolicy.Actor`, also APG's): a three-path trunk and a head.
 _OFFPOLICY_MODULES = ("trunk", "head")
-#: How each off-policy agent's head output becomes its deterministic action.
-_OFFPOLICY_OUTPUT = {"sac": "tanh_mean", "td3": "tanh"}
+#: How each such agent's head output becomes its deterministic action.
+_OFFPOLICY_OUTPUT = {"sac": "tanh_mean", "td3": "tanh", "apg": "tanh"}
 
 
 def _flatten(tree: Mapping[str, Any], prefix: str) -> dict[str, np.ndarray]:
@@ -89,7 +89,7 @@ def _ppo_layout(policy_params: Any, config: Any) -> tuple[dict, dict, Any]:
 
 
 def _offpolicy_layout(name: str, actor_params: Any, config: Any) -> tuple[dict, dict, Any]:
-    """(meta, arrays, None) of a SAC or TD3 actor."""
+    """(meta, arrays, None) of a SAC, TD3 or APG actor."""
     p = actor_params["params"]
     if np.ndim(p["head"]["out"]["bias"]) != 1:
         raise ValueError("export_actor_npz: batched params; pick one agent (agents.select_agent)")
@@ -108,8 +108,8 @@ def export_actor_npz(state: Any, config: Any, path: str | Path) -> Path:
     """Write the deterministic actor of a trained agent to `path` (.npz).
 
     Args:
-      state: one agent's train state (PPO, SAC or TD3; `agents.select_agent` picks one
-        of a seed batch); PPO's observation statistics are taken from it.
+      state: one agent's train state (PPO, SAC, TD3 or APG; `agents.select_agent` picks
+        one of a seed batch); PPO's and APG's observation statistics are taken from it.
       config: the agent's config.
       path: the file to write (its folder is created).
 
@@ -123,6 +123,9 @@ def export_actor_npz(state: Any, config: Any, path: str | Path) -> Path:
     policy_params = spec.policy_params(state)
     if spec.name == "ppo":
         layout, arrays, obs_stats = _ppo_layout(policy_params, config)
+    elif spec.name == "apg":  # (actor params, observation statistics)
+        layout, arrays, _ = _offpolicy_layout(spec.name, policy_params[0], config)
+        obs_stats = policy_params[1] if config.normalize_obs else None
     else:
         layout, arrays, obs_stats = _offpolicy_layout(spec.name, policy_params, config)
     meta = {f"meta/{k}": np.array(v) for k, v in layout.items()}

@@ -260,8 +260,8 @@ class _WandbWriter:
 
 
 def _log(writers: list[Any], history: dict[str, Any], new: dict[str, np.ndarray]) -> None:
-    """Every new record's metrics (mean over seeds, and per seed when several) at its
-    env-step count, and the segment's evaluation, in increasing steps (W&B needs that)."""
+    """Every new record's finite metrics (mean over seeds, and per seed when several) at
+    its env-step count, and the segment's evaluation, in increasing steps (W&B needs that)."""
     steps = new["env_steps"].max(axis=0)
     seeds = new["env_steps"].shape[0]
     scalars: list[tuple[str, float, int]] = []
@@ -276,6 +276,8 @@ def _log(writers: list[Any], history: dict[str, Any], new: dict[str, np.ndarray]
     if history["curve"] and history["curve"][-1]["records"] == history["records"]:
         point = history["curve"][-1]
         scalars.append(("eval/cost", point["eval_cost"], point["env_steps"]))
+    # a NaN metric means "none this record" (no episode ended): a gap, not a value
+    scalars = [(tag, value, step) for tag, value, step in scalars if np.isfinite(value)]
     for writer in writers:
         for tag, value, step in scalars:
             writer.add_scalar(tag, value, step)

@@ -38,6 +38,7 @@ AGENT = register_agent(
         policy_action=_policy_action,
         action_type=lambda config: config.action,
         traceable=TRACEABLE,
+        default_preset=DEFAULT_PRESET,
     )
 )
 

@@ -61,7 +61,7 @@ import optax
 from flax import struct
 
 from sc3jax.agents import networks
-from sc3jax.agents.core import as_typed_key, masked_mean, report_progress, scanned_train
+from sc3jax.agents.core import as_typed_key, masked_mean, report_every, scanned_train
 from sc3jax.agents.distributions import bernoulli_log_prob, gaussian_log_prob
 from sc3jax.agents.normalization import RunningStats
 from sc3jax.agents.ppo.config import PPOConfig
@@ -277,20 +277,7 @@ def update_step(
         env_steps=(state.update + 1) * config.batch_size,
     )
     state = state.replace(params=params, opt_state=opt_state, key=key, update=state.update + 1)
-    if config.progress_every:
-        jax.lax.cond(
-            (state.update % config.progress_every == 0) | (state.update == config.num_updates),
-            lambda: jax.debug.callback(
-                report_progress,
-                "ppo",
-                state.update,
-                metrics["env_steps"],
-                metrics["cost"],
-                config.progress_every,
-                config.total_steps,
-            ),  # fmt: skip
-            lambda: None,
-        )
+    report_every("ppo", state.update, metrics, config)
     return state, metrics
 
 

@@ -1,0 +1,149 @@
+"""Is the learned allocator the best causal scheme? APG against greedy and mpc, per seed.
+
+    python -m experiments.best_learned [--quick] [--out DIR] [--seed 0]
+        [--groups paper T2ms p-1dBW k10] [--seeds 3] [--episodes 1000]
+        [--k10-episodes 300] [--steps 400000]
+
+For every point of the groups below, `--seeds` APG agents (`agents.APGConfig`, the
+defaults, `--steps` env steps; training seeds `--seed` + i) are trained in one vmapped
+program per group, then each seed and the schemes `greedy`, `mpc` and `prescient` (the
+non-causal bound) are evaluated on the same `--episodes` episodes (evaluation key
+`--seed` + 1, never a training key). Reported per point and seed: the paired difference
+seed − greedy and seed − mpc (mean, 95% CI, verdict), and every scheme's gap to prescient.
+
+Groups (model §5): "paper" B_max ∈ {20, 30, 40, 50, 60, 80, 100} kHz on the paper
+default; "T2ms" T = 2 ms and "p-1dBW" p = −1 dBW, both at 50 kHz; "k10" the K = n = 10
+system at B_max ∈ {75, 100, 150, 200} kHz with `--k10-episodes` episodes (mpc costs
+~25 ms per env-cycle there, experiments/k10.py). Writes best_learned.{csv,json} to DIR
+(runs/best_learned).
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from typing import Any
+
+from experiments import setup
+from sc3jax.files import atomic_target
+
+NAME = "best_learned"
+GROUPS: dict[str, dict[str, Any]] = {
+    "paper": {"axes": {"B_max": (20e3, 30e3, 40e3, 50e3, 60e3, 80e3, 100e3)}},
+    "T2ms": {"axes": {"T": (2e-3,), "B_max": (50e3,)}},
+    "p-1dBW": {"axes": {"p_dbw": (-1.0,), "B_max": (50e3,)}},
+    "k10": {"axes": {"B_max": (75e3, 100e3, 150e3, 200e3)}, "system": "k10"},
+}
+QUICK_AXES = {"paper": {"B_max": (50e3,)}, "k10": {"B_max": (100e3,)},
+              **{name: GROUPS[name]["axes"] for name in ("T2ms", "p-1dBW")}}  # fmt: skip
+QUICK = {"seeds": 2, "episodes": 16, "k10_episodes": 8, "steps": 2048}
+FULL = {"seeds": 3, "episodes": 1000, "k10_episodes": 300, "steps": 400_000}
+REFERENCES = ("greedy", "mpc")
+BOUND = "prescient"
+
+
+def _parse(argv: Sequence[str] | None):
+    def add(p):
+        p.add_argument("--groups", nargs="+", default=list(GROUPS), choices=list(GROUPS))
+        for name in FULL:
+            p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
+
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    budget = QUICK if args.quick else FULL
+    for name, value in budget.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+        if getattr(args, name) < (2 if "episodes" in name else 1):
+            raise SystemExit(f"--{name.replace('_', '-')}: must be >= "
+                             f"{2 if 'episodes' in name else 1}")  # fmt: skip
+    return args
+
+
+def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]:
+    """Train the group's agents (one program), evaluate them and the references."""
+    import jax
+    import numpy as np
+
+    from sc3jax import agents
+    from sc3jax.evaluation import evaluate, paired_difference
+    from sc3jax.evaluation.evaluate import paired_verdict
+    from sc3jax.evaluation.sweep import Grid
+    from sc3jax.loop.scenario import stack
+
+    spec = GROUPS[name]
+    axes = QUICK_AXES[name] if args.quick else spec["axes"]
+    grid = Grid(axes=axes, system=spec.get("system", "paper"))
+    points = grid.points()
+    scenarios = [grid.scenario(p) for p in points]
+    episodes = args.k10_episodes if name == "k10" else args.episodes
+    config = agents.APGConfig(total_steps=args.steps)
+    seeds = args.seeds
+    keys = jax.random.split(jax.random.key(args.seed), seeds)
+    all_keys = jax.numpy.tile(keys, len(points))
+    stacked = stack([s for s in scenarios for _ in range(seeds)])
+    with setup.Timer() as train_timer:
+        states, metrics = agents.train_many(all_keys, stacked, config)
+        jax.block_until_ready(metrics)
+    print(f"[{name}] trained {len(points)} x {seeds} APG agents in {train_timer.seconds:.0f} s",
+          flush=True)  # fmt: skip
+    eval_key = jax.random.key(args.seed + 1)
+    rows = []
+    for i, (point, scenario) in enumerate(zip(points, scenarios, strict=True)):
+        with setup.Timer() as t:
+            refs = {r: evaluate(scenario, r, eval_key, episodes) for r in (*REFERENCES, BOUND)}
+        bound = refs[BOUND].cost_mean
+        for r in (*REFERENCES, BOUND):
+            rows.append({"group": name, **point, "scheme": r, "cost_mean": refs[r].cost_mean,
+                         "cost_ci95": refs[r].cost_ci95, "diverged": refs[r].diverged,
+                         "gap_to_prescient": refs[r].cost_mean - bound,
+                         "episodes": episodes})  # fmt: skip
+        for j in range(seeds):
+            state = agents.select_agent(states, i * seeds + j)
+            result = evaluate(scenario, agents.as_scheme(state, config, f"apg_seed{j}"),
+                              eval_key, episodes)  # fmt: skip
+            row = {"group": name, **point, "scheme": f"apg_seed{j}",
+                   "cost_mean": result.cost_mean, "cost_ci95": result.cost_ci95,
+                   "diverged": result.diverged, "gap_to_prescient": result.cost_mean - bound,
+                   "episodes": episodes,
+                   "train_expected_cost_last": float(np.asarray(metrics["expected_cost"])
+                                                     [i * seeds + j, -1])}  # fmt: skip
+            for r in REFERENCES:
+                d = paired_difference(result, refs[r])
+                row[f"vs_{r}_mean"], row[f"vs_{r}_ci95"] = d.diff_mean, d.diff_ci95
+                row[f"vs_{r}"] = paired_verdict(d.diff_mean, d.diff_ci95)
+            rows.append(row)
+        verdicts = [(row["vs_greedy"], row["vs_mpc"]) for row in rows[-seeds:]]
+        print(f"[{name}] {point}: greedy {refs['greedy'].cost_mean:.4g}, mpc "
+              f"{refs['mpc'].cost_mean:.4g}, prescient {bound:.4g}, apg seeds "
+              f"{[round(r['cost_mean'], 4) for r in rows[-seeds:]]} vs (greedy, mpc) "
+              f"{verdicts} ({t.seconds:.0f} s references)", flush=True)  # fmt: skip
+    budget[name] = {"points": len(points), "episodes": episodes,
+                    "train_seconds": train_timer.seconds}  # fmt: skip
+    return rows
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    setup.configure_cpu()  # one device per core: `train_many` shards the agents over them
+    args = _parse(argv)
+    clock = setup.RunClock()
+    out = setup.out_dir(args, NAME)
+    budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps}
+    rows = [row for name in args.groups for row in _group_rows(name, args, budget)]
+    fields = sorted({k for r in rows for k in r}, key=lambda k: (k not in rows[0], k))
+    paths = setup.output_paths(out, NAME)
+    with atomic_target(paths["csv"]) as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    learned = [r for r in rows if r["scheme"].startswith("apg")]
+    summary = {r: sum(x[f"vs_{r}"] == "beats" for x in learned) for r in REFERENCES}
+    payload = {"rows": rows, "beats": summary, "agents": len(learned),
+               "run": clock.info(args.quick, budget), "seed": args.seed}  # fmt: skip
+    setup.write_json(paths["json"], payload)
+    print(f"APG beats greedy for {summary['greedy']} and mpc for {summary['mpc']} of "
+          f"{len(learned)} (point, seed) pairs; wrote {paths['csv']}")  # fmt: skip
+    return payload
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,326 @@
+"""Analytic policy gradients through the expected-cost recursion, registered as "apg"
+(model §6.3).
+
+    config = APGConfig()                                   # defaults sized at 50 kHz
+    state, metrics = agents.train(key, scenario, config)   # jitted, cached per config
+    bound = agents.as_scheme(state, config)                # the deterministic actor
+
+The loop is differentiable end to end: the expected cost of a cycle, tr(S V) + tr(M P_t)
+(model §1.12), is a smooth function of the allocation through the finite-blocklength
+rate, the distortion and the Kalman covariance recursion (model §1.3–1.6, §1.9), and the
+allocation is a smooth function of the actor's parameters. So instead of estimating a
+policy gradient from sampled returns (PPO, SAC, TD3), this trainer back-propagates the
+cost itself, as SHAC (Xu et al. 2022) and brax's APG do for physics:
+
+- the actor is the off-policy agents' (`offpolicy.Actor`: the paper's three-path trunk and
+  a Dense(h)-tanh-Dense(h)-tanh-Dense(K) head) with a = tanh(f(o)) ∈ (−1, 1)^K, so every
+  share (a_k + 1) / Σ_i (a_i + 1) of the paper's eq. B_k is a smooth function of f;
+- `num_envs` auto-resetting environments run `window` cycles per gradient step; the loss
+  is the mean expected cost of those cycles, its gradient flows through every cycle of the
+  window (truncated back-propagation: the window's first state is a constant), through
+  P_{t+1|t} into the next observation and the next allocation;
+- the covariance recursion is `schemes.planning.posterior` / `predict` (the √π-free form:
+  finite gradients at π_k = 0); the environment's own step (`env.step_bandwidth`, with
+  auto-reset) draws the true state, measurements and the next channel, and its P is
+  replaced by the differentiable one (the same value up to rounding); a reset cuts the
+  gradient (P = P₁);
+- the Rayleigh draws |h|² are exogenous (they do not depend on the allocation), so
+  sampling them is already a reparameterisation, and the true state, measurement and
+  process noises are fixed draws of the cycle's key: the gradient is the exact pathwise
+  (reparameterised) derivative of the window's cost, also through the simulated x̂ (an
+  input of the actor, and of the distortion in the `second_moment` signal-variance mode,
+  model §1.4), tested against finite differences in float64;
+- Adam on the clipped gradient (optax); a step with a non-finite gradient is skipped
+  (`optax.apply_if_finite`), so a deep fade or a diverging episode cannot poison the actor;
+- optional observation normalisation (running statistics updated after each window, held
+  constant inside it, as PPO's `normalize_obs`).
+
+No critic: the window's expected costs are the whole objective (SHAC's learned tail value
+is left out: at 100 kHz a window of 32 cycles trained no better than 16, model §6.3).
+Everything runs as one `lax.scan` over gradient steps inside one `jit`; `train` is a pure
+function of (key, scenario): `jax.vmap` over seeds and stacked scenarios works.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from sc3jax.agents.core import (
+    ConfigChecker,
+    as_typed_key,
+    masked_mean,
+    report_every,
+    scanned_train,
+)
+from sc3jax.agents.networks import HIDDEN, dummy_observation
+from sc3jax.agents.normalization import RunningStats
+from sc3jax.agents.offpolicy import Actor
+from sc3jax.agents.registry import AgentSpec, register_agent
+from sc3jax.loop.env import EnvState, Observation, observation_sizes, observe, reset, step_bandwidth
+from sc3jax.loop.reward import cost_floor
+from sc3jax.loop.scenario import Scenario
+from sc3jax.loop.wrappers import action_to_bandwidth, with_auto_reset
+from sc3jax.schemes import planning
+
+Array = jax.Array
+Params = Any
+
+#: Named configurations: "default" is the class defaults (`sc3jax train`'s agent).
+PRESETS: dict[str, dict[str, Any]] = {"default": {}}
+#: The float fields `train_many` can trace (arithmetic only).
+TRACEABLE = ("learning_rate", "max_grad_norm")
+#: Consecutive non-finite gradients `optax.apply_if_finite` skips before it applies one.
+MAX_SKIPPED_STEPS = 1000
+
+
+@dataclasses.dataclass(frozen=True)
+class APGConfig:
+    """Hyperparameters of the analytic-policy-gradient trainer (model §6.3). Frozen and
+    hashable: a static argument of the compiled trainer."""
+
+    total_steps: int = 400_000  # environment steps (cycles × environments)
+    num_envs: int = 64
+    window: int = 16  # cycles per gradient step (truncated back-propagation)
+    learning_rate: float = 1e-3
+    adam_eps: float = 1e-8
+    max_grad_norm: float = 1.0
+    hidden: int = HIDDEN
+    normalize_obs: bool = True
+    obs_clip: float = 10.0
+    progress_every: int = 0  # host progress line every N gradient steps (0: silent)
+
+    def __post_init__(self) -> None:
+        check = ConfigChecker(self)
+        check.ints(("total_steps", "num_envs", "window", "hidden"), 1)
+        check.ints(("progress_every",), 0)
+        check.bools(("normalize_obs",))
+        check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
+        check.require(
+            self.total_steps >= self.batch_size,
+            "total_steps",
+            f"must be >= num_envs * window = {self.batch_size}",
+        )
+
+    @property
+    def batch_size(self) -> int:
+        """Environment steps per gradient step, num_envs × window."""
+        return self.num_envs * self.window
+
+    @property
+    def num_updates(self) -> int:
+        """Gradient steps: total_steps // (num_envs · window)."""
+        return self.total_steps // self.batch_size
+
+
+@struct.dataclass
+class TrainState:
+    """Everything `train` carries from one gradient step to the next."""
+
+    actor_params: Params
+    opt_state: Any
+    obs_stats: RunningStats
+    env_state: EnvState  # (num_envs, ...)
+    episode_return: Array  # (num_envs,) running Σ −c_t
+    episode_length: Array  # (num_envs,)
+    key: Array
+    update: Array  # () gradient steps done
+
+
+def make_optimizer(config: APGConfig) -> optax.GradientTransformation:
+    """Adam on the globally clipped gradient; non-finite gradients skip the step."""
+    inner = optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm),
+        optax.adam(config.learning_rate, eps=config.adam_eps),
+    )
+    return optax.apply_if_finite(inner, MAX_SKIPPED_STEPS)
+
+
+def actor_action(params: Params, obs: Observation, stats: RunningStats, config: APGConfig) -> Array:
+    """a = tanh(f(o)) ∈ (−1, 1)^K, o normalised first when `config.normalize_obs`."""
+    if config.normalize_obs:
+        obs = stats.normalize(obs, config.obs_clip)
+    K = obs.channel.shape[-1]
+    return jnp.tanh(Actor(K, 1, config.hidden).apply(params, obs))
+
+
+def init_state(key: Array, scenario: Scenario, config: APGConfig) -> TrainState:
+    """A fresh actor (policy gain 0.01: it starts at the equal split), Adam state, unit
+    observation statistics and `num_envs` reset environments."""
+    key = as_typed_key(key)
+    key, k_actor, k_reset = jax.random.split(key, 3)
+    sizes = observation_sizes(scenario)
+    dtype = scenario.P1.dtype
+    params = Actor(scenario.num_sensors, 1, config.hidden).init(
+        k_actor, dummy_observation(sizes, dtype)
+    )
+    keys = jax.random.split(k_reset, config.num_envs)
+    env_state, _ = jax.vmap(reset, in_axes=(0, None))(keys, scenario)
+    return TrainState(
+        actor_params=params,
+        opt_state=make_optimizer(config).init(params),
+        obs_stats=RunningStats.create(sizes, dtype),
+        env_state=env_state,
+        episode_return=jnp.zeros((config.num_envs,), dtype),
+        episode_length=jnp.zeros((config.num_envs,), jnp.int32),
+        key=key,
+        update=jnp.zeros((), jnp.int32),
+    )
+
+
+def differentiable_cycle(
+    params: Params,
+    stats: RunningStats,
+    key: Array,
+    env_state: EnvState,
+    scenario: Scenario,
+    config: APGConfig,
+) -> tuple[EnvState, dict[str, Array]]:
+    """One cycle of one environment, differentiable in `params` (see the module docstring).
+
+    Returns:
+      (next state, with P_{t+1|t} from the differentiable recursion unless the episode
+      was reset; record: expected_cost tr(M P_t), cost c_t, done, obs).
+    """
+    s = scenario
+    obs = observe(env_state, s)
+    B = action_to_bandwidth(actor_action(params, obs, stats, config), s.B_max)
+    P_post = planning.posterior(env_state.P, env_state.xhat, env_state.h2, B, s)
+    next_state, _, _, done, info = with_auto_reset(step_bandwidth)(key, env_state, B, s)
+    P_next = jnp.where(done, next_state.P, planning.predict(P_post, s))
+    record = {"expected_cost": planning.expected_cost(P_post, s), "cost": info["cost"],
+              "done": done, "obs": obs}  # fmt: skip
+    return next_state.replace(P=P_next), record
+
+
+def window_loss(
+    params: Params,
+    stats: RunningStats,
+    env_state: EnvState,
+    keys: Array,
+    scenario: Scenario,
+    config: APGConfig,
+) -> tuple[Array, tuple[EnvState, dict[str, Array]]]:
+    """Mean expected cost tr(M P_t) over `window` cycles of `num_envs` environments
+    (keys (window, num_envs)), and (the last state, the per-cycle records)."""
+    cycle = jax.vmap(differentiable_cycle, in_axes=(None, None, 0, 0, None, None))
+
+    def step(state: EnvState, keys_t: Array) -> tuple[EnvState, dict[str, Array]]:
+        return cycle(params, stats, keys_t, state, scenario, config)
+
+    last, records = jax.lax.scan(step, env_state, keys)
+    return jnp.mean(records["expected_cost"]), (last, records)
+
+
+def update_step(
+    state: TrainState, scenario: Scenario, config: APGConfig
+) -> tuple[TrainState, dict[str, Array]]:
+    """One gradient step: a window of cycles, back-propagated, one Adam step."""
+    key, k_env = jax.random.split(state.key)
+    keys = jax.random.split(k_env, config.batch_size).reshape(config.window, config.num_envs)
+    grad_fn = jax.value_and_grad(window_loss, has_aux=True)
+    (loss, (env_state, records)), grads = grad_fn(
+        state.actor_params, state.obs_stats, state.env_state, keys, scenario, config
+    )
+    env_state = jax.lax.stop_gradient(env_state)
+    tx = make_optimizer(config)
+    updates, opt_state = tx.update(grads, state.opt_state, state.actor_params)
+    params = optax.apply_updates(state.actor_params, updates)
+    stats = state.obs_stats
+    if config.normalize_obs:
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), records["obs"])
+        stats = stats.update(flat)
+
+    ep_ret, ep_len, finished_ret, finished_len = _episode_returns(state, records)
+    dtype = loss.dtype
+    grad_norm = optax.tree.norm(grads)
+    metrics = {
+        "expected_cost": cost_floor(scenario) + loss,
+        "cost": jnp.mean(records["cost"]),
+        "grad_norm": grad_norm,
+        "skipped": jnp.logical_not(jnp.isfinite(grad_norm)).astype(dtype),
+        "episode_return": masked_mean(finished_ret, records["done"]),
+        "episode_length": masked_mean(finished_len.astype(dtype), records["done"]),
+        "episodes": jnp.sum(records["done"]),
+        "env_steps": (state.update + 1) * config.batch_size,
+    }
+    state = TrainState(
+        actor_params=params,
+        opt_state=opt_state,
+        obs_stats=stats,
+        env_state=env_state,
+        episode_return=ep_ret,
+        episode_length=ep_len,
+        key=key,
+        update=state.update + 1,
+    )
+    report_every("apg", state.update, metrics, config)
+    return state, metrics
+
+
+def _episode_returns(
+    state: TrainState, records: dict[str, Array]
+) -> tuple[Array, Array, Array, Array]:
+    """Running returns Σ −c_t and lengths after the window, and per cycle the return and
+    length of each episode that ended there (0 elsewhere)."""
+
+    def step(carry: tuple[Array, Array], x: tuple[Array, Array]) -> tuple[tuple, tuple]:
+        ret, length = carry
+        cost, done = x
+        ret, length = ret - cost, length + 1
+        out = (jnp.where(done, ret, 0.0), jnp.where(done, length, 0))
+        return (jnp.where(done, 0.0, ret), jnp.where(done, 0, length)), out
+
+    carry = (state.episode_return, state.episode_length)
+    (ret, length), (finished_ret, finished_len) = jax.lax.scan(
+        step, carry, (jax.lax.stop_gradient(records["cost"]), records["done"])
+    )
+    return ret, length, finished_ret, finished_len
+
+
+def make_step(config: APGConfig) -> Callable[[TrainState, Scenario], tuple[TrainState, dict]]:
+    """``step(state, scenario)``: one `update_step`, one metrics record."""
+    return lambda state, scenario: update_step(state, scenario, config)
+
+
+def policy_params(state: TrainState) -> tuple[Params, RunningStats]:
+    """(actor params, observation statistics): what `policy_action` needs."""
+    return state.actor_params, state.obs_stats
+
+
+def policy_action(
+    policy: tuple[Params, RunningStats], obs: Observation, config: APGConfig
+) -> Array:
+    """The deterministic action tanh(f(o)) ∈ (−1, 1)^K (model §3.6 `drl`)."""
+    params, stats = policy
+    return actor_action(params, obs, stats, config)
+
+
+#: `train(key, scenario) -> (TrainState, metrics)`: `num_updates` gradient steps as one
+#: `lax.scan`; metrics: (num_updates,) arrays of expected_cost (mean tr(SV) + tr(M P_t)
+#: of the window, the loss plus the floor), cost (mean sampled c_t), grad_norm (before
+#: clipping), skipped (1 where the gradient was not finite), episode_return,
+#: episode_length, episodes and env_steps.
+make_train = scanned_train(init_state, make_step, lambda config: config.num_updates)
+
+AGENT = register_agent(
+    AgentSpec(
+        name="apg",
+        config_type=APGConfig,
+        presets=PRESETS,
+        make_train=make_train,
+        init_state=init_state,
+        make_step=make_step,
+        num_records=lambda config: config.num_updates,
+        policy_params=policy_params,
+        policy_action=policy_action,
+        traceable=TRACEABLE,
+        default_preset="default",
+    )
+)

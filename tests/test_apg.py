@@ -1,0 +1,153 @@
+"""The analytic-policy-gradient agent (`sc3jax.agents.apg`, model §6.3): its gradient
+against finite differences in float64, its covariance recursion against the
+environment's, that it learns, that seed batches equal single runs, and its export."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sc3jax import agents, env, paper_scenario
+from sc3jax.agents import apg
+from sc3jax.deploy.export import export_actor_npz, numpy_actor
+from sc3jax.evaluation.evaluate import evaluate, paired_difference
+from sc3jax.loop.wrappers import action_to_bandwidth
+
+SMALL = {"num_envs": 3, "window": 5, "hidden": 8}
+
+
+def _window(scenario, config, seed=0):
+    """(initial train state, window keys) of a small run; the actor in the scenario's
+    dtype (Flax initialises float32 parameters)."""
+    state = apg.init_state(jax.random.key(seed), scenario, config)
+    dtype = scenario.P1.dtype
+    state = state.replace(actor_params=jax.tree.map(lambda p: p.astype(dtype), state.actor_params))
+    keys = jax.random.split(jax.random.key(seed + 1), config.batch_size)
+    return state, keys.reshape(config.window, config.num_envs)
+
+
+@pytest.mark.parametrize("mode", ["innovation", "second_moment"])
+def test_window_gradient_matches_finite_differences(x64, mode):
+    """d(window loss)/dθ along a random direction equals the central difference, float64:
+    the gradient is exact, through P, the simulated x̂ and every later allocation."""
+    s = paper_scenario(B_max=30e3, dtype=jnp.float64, signal_variance=mode)
+    config = apg.APGConfig(total_steps=15, normalize_obs=False, **SMALL)
+    state, keys = _window(s, config)
+    direction = jax.tree.map(
+        lambda p: jax.random.normal(jax.random.key(7), p.shape, p.dtype), state.actor_params
+    )
+
+    def loss_along(step: float) -> jax.Array:
+        params = jax.tree.map(lambda p, d: p + step * d, state.actor_params, direction)
+        return apg.window_loss(params, state.obs_stats, state.env_state, keys, s, config)[0]
+
+    grad = jax.grad(lambda p: apg.window_loss(p, state.obs_stats, state.env_state, keys, s,
+                                              config)[0])(state.actor_params)  # fmt: skip
+    analytic = sum(jnp.vdot(g, d) for g, d in
+                   zip(jax.tree.leaves(grad), jax.tree.leaves(direction), strict=True))  # fmt: skip
+    eps = 1e-6
+    numeric = (loss_along(eps) - loss_along(-eps)) / (2 * eps)
+    assert abs(float(analytic)) > 1e-3  # the allocation matters
+    np.testing.assert_allclose(float(analytic), float(numeric), rtol=1e-7)
+
+
+def test_differentiable_covariance_is_the_environments(x64):
+    """The P that `differentiable_cycle` carries equals the environment's own Kalman
+    recursion (`env.step_bandwidth`), and a reset episode gets P₁."""
+    s = paper_scenario(B_max=40e3, dtype=jnp.float64)
+    config = apg.APGConfig(total_steps=15, normalize_obs=False, **SMALL)
+    state, keys = _window(s, config)
+    env_state = state.env_state
+    cycle = jax.vmap(apg.differentiable_cycle, in_axes=(None, None, 0, 0, None, None))
+    for t in range(config.window):
+        ours, record = cycle(state.actor_params, state.obs_stats, keys[t], env_state, s, config)
+        obs = jax.vmap(env.observe, in_axes=(0, None))(env_state, s)
+        action = apg.actor_action(state.actor_params, obs, state.obs_stats, config)
+        B = action_to_bandwidth(action, s.B_max)
+        theirs = jax.vmap(env.step_bandwidth, in_axes=(0, 0, 0, None))(
+            jax.vmap(lambda k: jax.random.split(k)[0])(keys[t]), env_state, B, s
+        )[0]
+        done = np.asarray(record["done"])
+        want = np.where(done[:, None, None], np.asarray(s.P1), np.asarray(theirs.P))
+        np.testing.assert_allclose(np.asarray(ours.P), want, rtol=1e-9, atol=1e-12)
+        env_state = ours
+
+
+def test_non_finite_gradient_skips_the_step():
+    """A NaN gradient leaves the actor as it was (optax.apply_if_finite)."""
+    s = paper_scenario()
+    config = apg.APGConfig(total_steps=15, **SMALL)
+    state, _ = _window(s, config)
+    tx = apg.make_optimizer(config)
+    nan = jax.tree.map(lambda p: jnp.full_like(p, jnp.nan), state.actor_params)
+    updates, _ = tx.update(nan, state.opt_state, state.actor_params)
+    for u in jax.tree.leaves(updates):
+        assert np.all(np.asarray(u) == 0)
+
+
+def test_config_is_checked():
+    with pytest.raises(ValueError, match=r"APGConfig.window: must be an int >= 1"):
+        apg.APGConfig(window=0)
+    with pytest.raises(ValueError, match=r"APGConfig.total_steps: must be >= num_envs"):
+        apg.APGConfig(total_steps=10, num_envs=4, window=4)
+    with pytest.raises(ValueError, match=r"APGConfig.learning_rate"):
+        apg.APGConfig(learning_rate=float("nan"))
+
+
+def test_progress_line(capfd):
+    """progress_every=1 prints the host progress line (steps of the total, mean cost)."""
+    config = apg.APGConfig(total_steps=2 * 32, num_envs=4, window=8, hidden=8, progress_every=1)
+    agents.train(jax.random.key(0), paper_scenario(), config, agents.FAST_COMPILE)
+    out = capfd.readouterr().out
+    assert "[apg]" in out and "/64 env-steps" in out and "mean cost" in out
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """A tiny-budget APG agent at 50 kHz (30 gradient steps of 16 envs × 16 cycles)."""
+    s = paper_scenario(B_max=50e3)
+    config = apg.APGConfig(total_steps=30 * 256, num_envs=16, window=16)
+    state, metrics = agents.train(jax.random.key(0), s, config, agents.FAST_COMPILE)
+    return s, config, state, metrics
+
+
+def test_learns_to_beat_equal_on_a_tiny_budget(trained):
+    """After 7680 env steps the deterministic actor beats the equal split on 300 common-
+    random-number episodes (paired 95% CI below 0); its training metrics are finite."""
+    s, config, state, metrics = trained
+    assert metrics["expected_cost"].shape == (config.num_updates,)
+    assert np.all(np.isfinite(np.asarray(metrics["expected_cost"])))
+    assert float(np.sum(metrics["skipped"])) == 0
+    assert int(metrics["env_steps"][-1]) == config.num_updates * config.batch_size
+    key = jax.random.key(11)
+    mine = evaluate(s, agents.as_scheme(state, config, "apg"), key, 300)
+    diff = paired_difference(mine, evaluate(s, "equal", key, 300))
+    assert diff.diff_mean + diff.diff_ci95 < 0, diff
+
+
+def test_export_matches_the_actor_with_normalisation(tmp_path, trained):
+    """The NumPy forward pass of the exported actor (trunk, head, observation statistics)
+    matches `policy_action`."""
+    s, config, state, _ = trained
+    obs = jax.vmap(env.observe, in_axes=(0, None))(state.env_state, s)
+    act = numpy_actor(export_actor_npz(state, config, tmp_path / "apg.npz"))
+    assert (act.agent, act.action_dim) == ("apg", s.num_sensors)
+    want = np.asarray(agents.make_actor(state, config)(obs))
+    np.testing.assert_allclose(act(tuple(np.asarray(x) for x in obs)), want, atol=1e-5)
+    assert float(np.max(np.abs(np.asarray(state.obs_stats.var.cov) - 1))) > 1e-3  # were used
+
+
+@pytest.mark.slow  # compiles the seed-batched trainer
+def test_vmapped_seeds_equal_single_runs():
+    """`train_many` over 2 seeds gives each seed's `train` metrics and actor."""
+    s = paper_scenario(B_max=40e3)
+    config = apg.APGConfig(total_steps=4 * 64, num_envs=8, window=8, hidden=16)
+    keys = jax.random.split(jax.random.key(5), 2)
+    states, many = agents.train_many(keys, s, config, agents.FAST_COMPILE)
+    for i in range(2):
+        state, one = agents.train(keys[i], s, config, agents.FAST_COMPILE)
+        for name in one:
+            np.testing.assert_allclose(many[name][i], one[name], rtol=1e-5, atol=1e-6)
+        for a, b in zip(jax.tree.leaves(agents.select_agent(states, i).actor_params),
+                        jax.tree.leaves(state.actor_params), strict=True):  # fmt: skip
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
