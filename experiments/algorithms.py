@@ -1,19 +1,21 @@
-"""PPO vs SAC vs TD3 at B_max = 40 kHz: training curves and a common final evaluation.
+"""PPO vs APG vs SAC vs TD3 at B_max = 40 kHz: training curves, a common final evaluation.
 
     python -m experiments.algorithms [--quick] [--out DIR] [--seed 0] [--offpolicy-steps N]
 
 Training curves: the mean training cost per cycle (mean c_t over the env steps of each
-PPO update / each off-policy logging cycle, exploration included) against env steps,
-mean ± 95% Student-t CI over seeds. Each final agent is then evaluated by the common
-evaluator (deterministic action, full-horizon episodes, the same evaluation key for every
-agent, and for the `equal` reference).
+PPO update / APG gradient step / off-policy logging cycle, exploration included; APG has
+none) against env steps and against wall-clock seconds (each algorithm's measured
+training time, compilation included, spread evenly over its records: one compiled program
+gives no per-record times), mean ± 95% Student-t CI over seeds. Each final agent is then
+evaluated by the common evaluator (deterministic action, full-horizon episodes, the same
+evaluation key for every agent, and for the `equal` reference).
 
 Budgets (`budgets.algorithm_budget`): full mode trains 3 seeds each; PPO 4e5 env steps
 (the paper's); SAC and TD3 1e5 env steps: they do one gradient step (batch 256, five
 networks) per env step, which makes each of their env steps far dearer than PPO's on a
 CPU, and 1e5 steps is the budget at which off-policy methods are usually compared
-(sample efficiency; measured wall times: README "Results"). Quick mode: 1 seed, ~1000
-env steps each, 16 evaluation episodes.
+(sample efficiency; measured wall times: README "Results"); APG (model §6.3) 4e5.
+Quick mode: 1 seed, ~1000 env steps each, 16 evaluation episodes.
 
 Outputs (in --out, default runs/algorithms): algorithms.csv (algorithm, seed, env_steps,
 cost, expected_cost, episode_return per record; then rows with env_steps "eval" holding
@@ -38,16 +40,18 @@ from sc3jax.evaluation.sweep import write_csv
 
 NAME = "algorithms"
 B_MAX = 40e3
-ALGORITHMS = ("ppo", "sac", "td3")
-LABELS = {"ppo": "PPO (tuned)", "sac": "SAC", "td3": "TD3"}
+ALGORITHMS = ("ppo", "apg", "sac", "td3")
+LABELS = {"ppo": "PPO (tuned)", "apg": "APG (analytic gradients)", "sac": "SAC", "td3": "TD3"}
 
 
-def _curve_rows(algo: str, seeds: Sequence[int], metrics: dict) -> list[dict]:
+def _curve_rows(algo: str, seeds: Sequence[int], metrics: dict, seconds: float) -> list[dict]:
     rows = []
     steps = np.asarray(metrics["env_steps"])
+    records = steps.shape[1]
     for i, seed in enumerate(seeds):
-        for j in range(steps.shape[1]):
+        for j in range(records):
             rows.append({"algorithm": algo, "seed": seed, "env_steps": int(steps[i, j]),
+                         "wall_seconds": seconds * (j + 1) / records,
                          "cost": float(metrics["cost"][i, j]),
                          "expected_cost": float(metrics["expected_cost"][i, j]),
                          "episode_return": float(metrics["episode_return"][i, j])})  # fmt: skip
@@ -55,14 +59,19 @@ def _curve_rows(algo: str, seeds: Sequence[int], metrics: dict) -> list[dict]:
 
 
 def _plot(rows: list[dict], path: Any, title: str) -> None:
-    fig, ax = plotting.new_figure((6.4, 4.2))
-    for algo in ALGORITHMS:
-        pts = [r for r in rows if r["algorithm"] == algo]
-        xs = sorted({r["env_steps"] for r in pts})
-        ys = [[r["cost"] for r in pts if r["env_steps"] == x] for x in xs]
-        mean = [np.nanmean(y) for y in ys]
-        plotting.draw_band(ax, xs, mean, [tables.t_ci95(y) for y in ys], LABELS[algo])
-    plotting.finish_axes(ax, "environment steps", "training cost per cycle", title, logy=True)
+    fig, axes = plotting.new_figure((11.0, 4.2), ncols=2)
+    panels = ((axes[0], "env_steps", "environment steps"),
+              (axes[1], "wall_seconds", "wall-clock seconds (compile included)"))  # fmt: skip
+    for ax, x, xlabel in panels:
+        for algo in ALGORITHMS:
+            pts = [r for r in rows if r["algorithm"] == algo]
+            steps = sorted({r["env_steps"] for r in pts})
+            ys = [[r["cost"] for r in pts if r["env_steps"] == st] for st in steps]
+            xs = [float(np.mean([r[x] for r in pts if r["env_steps"] == st])) for st in steps]
+            mean = [np.nanmean(y) for y in ys]
+            plotting.draw_band(ax, xs, mean, [tables.t_ci95(y) for y in ys], LABELS[algo])
+        plotting.finish_axes(ax, xlabel, "training cost per cycle", title if x == "env_steps"
+                             else "", logx=x == "wall_seconds", logy=True)  # fmt: skip
     plotting.save(fig, path)
 
 
@@ -96,7 +105,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             print(f"[{algo}] {len(seeds)} seed(s) × {steps} steps in {timings[algo]:.1f} s "
                   f"({len(seeds) * steps / timings[algo]:.0f} agent-steps/s, compile incl.)",
                   flush=True)  # fmt: skip
-        rows += _curve_rows(algo, seeds, metrics)
+        rows += _curve_rows(algo, seeds, metrics, timings[algo])
         for i, seed in enumerate(seeds):
             bound = agents.as_scheme(agents.select_agent(states, i), config)
             r = evaluate(scenario, bound, eval_key, b["episodes"], name=f"{algo}_seed{seed}")

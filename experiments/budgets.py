@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sc3jax.agents import ppo, sac, td3
+from sc3jax.agents import apg, ppo, sac, td3
 
 #: The budget's keys that are PPOConfig fields.
 PPO_FIELDS = ("total_steps", "num_steps", "minibatch_size", "epochs")
@@ -38,23 +38,31 @@ def ppo_config(quick: bool, preset: str = "tuned", **fields: Any) -> ppo.PPOConf
     return ppo.PPOConfig(**{**ppo.PRESETS[preset], **{k: b[k] for k in PPO_FIELDS}, **fields})
 
 
+def apg_config(quick: bool) -> apg.APGConfig:
+    """The `apg` agent of the cost figures (model §6.3): its defaults (4e5 env steps), or
+    4 gradient steps of 8 environments × 16 cycles with --quick."""
+    return apg.APGConfig(total_steps=512, num_envs=8) if quick else apg.APGConfig()
+
+
 def algorithm_budget(quick: bool, offpolicy_steps: int | None = None) -> dict[str, Any]:
-    """experiments/algorithms.py: seeds, PPO and SAC/TD3 env steps, logging, episodes.
+    """experiments/algorithms.py: seeds, PPO, APG and SAC/TD3 env steps, logging, episodes.
 
     SAC/TD3 do one gradient step per env step, so they get 1e5 steps in full mode (the
     budget at which off-policy methods are usually compared; wall times in README
-    "Results"), PPO the paper's 4e5.
+    "Results"), PPO the paper's 4e5, APG (the default agent) the same 4e5.
     """
     if quick:
-        return {"seeds": 1, "ppo_steps": 1024, "offpolicy_steps": offpolicy_steps or 1000,
-                "log_every": 250, "episodes": 16}  # fmt: skip
-    return {"seeds": 3, "ppo_steps": 400_000, "offpolicy_steps": offpolicy_steps or 100_000,
-            "log_every": 2000, "episodes": 1000}  # fmt: skip
+        return {"seeds": 1, "ppo_steps": 1024, "apg_steps": 2048,
+                "offpolicy_steps": offpolicy_steps or 1000, "log_every": 250,
+                "episodes": 16}  # fmt: skip
+    return {"seeds": 3, "ppo_steps": 400_000, "apg_steps": 400_000,
+            "offpolicy_steps": offpolicy_steps or 100_000, "log_every": 2000,
+            "episodes": 1000}  # fmt: skip
 
 
 def algorithm_configs(b: dict[str, Any], quick: bool) -> dict[str, Any]:
-    """The PPO ("tuned"), SAC and TD3 ("tuned": the expected-cost reward, scale 0.1)
-    configs of experiments/algorithms.py under budget `b`."""
+    """The PPO ("tuned"), SAC and TD3 ("tuned": the expected-cost reward, scale 0.1) and
+    APG (its defaults) configs of experiments/algorithms.py under budget `b`."""
     ppo_extra = {k: budget(True)[k] for k in PPO_FIELDS[1:]} if quick else {}
     shared = {"total_steps": b["offpolicy_steps"], "log_every": b["log_every"]}
     return {
@@ -63,4 +71,5 @@ def algorithm_configs(b: dict[str, Any], quick: bool) -> dict[str, Any]:
         # lets the entropy bonus dominate the return for the first ~1e4 steps.
         "sac": sac.SACConfig(**shared, **sac.PRESETS["tuned"], ent_coef_init=0.1),
         "td3": td3.TD3Config(**shared, **td3.PRESETS["tuned"]),
+        "apg": apg.APGConfig(total_steps=b["apg_steps"]),
     }

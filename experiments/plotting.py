@@ -15,6 +15,7 @@ from sc3jax.files import atomic_target
 
 LABELS = {
     "drl": "DRL (PPO)",
+    "apg": "APG (analytic gradients)",
     "equal": "Equal",
     "sensing": "Sensing-based",
     "communication": "Communication-based",
@@ -24,7 +25,7 @@ LABELS = {
     "full": "Full bandwidth (reference)",
     "scheduling": "DRL scheduling",
 }
-MARKERS = dict(zip(LABELS, "os^vDPXx*", strict=True))
+MARKERS = dict(zip(LABELS, "ohs^vDPXx*", strict=True))
 #: Size of a one-panel figure, inches (two panels: twice as wide, less a margin).
 ONE_PANEL = (6, 4.2)
 TWO_PANELS = (11, 4.2)

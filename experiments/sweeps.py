@@ -29,7 +29,10 @@ from sc3jax import paper_scenario
 from sc3jax.evaluation.sweep import Grid, drl_runner, run_sweep, write_csv
 
 #: Schemes of every cost figure (model §5).
-COST_SCHEMES = ("drl", "equal", "sensing", "communication", "greedy", "mpc", "prescient", "full")
+#: "drl" is the paper's agent (PPO, tuned), "apg" the default one (model §6.3), trained
+#: beside it on the same keys (`drl_runner`'s `also`).
+COST_SCHEMES = ("drl", "apg", "equal", "sensing", "communication", "greedy", "mpc",
+                "prescient", "full")  # fmt: skip
 #: Metric columns that must be numbers (never NaN) in every CSV row.
 METRICS = ("cost_mean", "cost_ci95", "state_cost", "input_cost", "throughput", "diverged")
 
@@ -109,7 +112,8 @@ def settings(args: argparse.Namespace, spec: SweepSpec) -> dict[str, Any]:
     b = figure_budget(args, spec)
     chunk = args.chunk_size or b["chunk_size"]
     ppo = budgets.ppo_config(args.quick)
-    return {"ppo": dataclasses.asdict(ppo) if "drl" in schemes else None,
+    extra = {"apg": dataclasses.asdict(budgets.apg_config(args.quick))} if "apg" in schemes else {}
+    return {"ppo": dataclasses.asdict(ppo) if "drl" in schemes else None, **extra,
             "seeds": b["seeds"], "train_seed": args.seed, "eval_seed": args.seed,
             "episodes": b["episodes"], "chunk_size": chunk}  # fmt: skip
 
@@ -151,8 +155,9 @@ def figure_sweep(
         sweep_dir, reused = out.parent / reuse_from / sub, True
     drl = None
     if "drl" in schemes:
+        also = {"apg": budgets.apg_config(args.quick)} if "apg" in schemes else None
         drl = drl_runner(budgets.ppo_config(args.quick), seeds=b["seeds"],
-                         episodes=b["episodes"], train_seed=args.seed)  # fmt: skip
+                         episodes=b["episodes"], train_seed=args.seed, also=also)  # fmt: skip
     start = time.perf_counter()
     rows = run_sweep(grid, schemes, sweep_dir, seed=args.seed, episodes=b["episodes"],
                      chunk_size=chosen["chunk_size"], progress=not args.quiet,

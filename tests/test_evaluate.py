@@ -172,3 +172,20 @@ def test_labels_do_not_recompile(scenario):
     r = evaluate(scenario, "equal", key, episodes=EPISODES, name="equal_seed0")
     assert r.scheme == "equal_seed0"
     assert _evaluate_jit._cache_size() == before
+
+
+@pytest.mark.slow  # compiles mpc's stacked evaluation
+def test_a_stack_of_one_scenario_evaluates_like_the_scenario():
+    """`evaluate_stacked` of a one-scenario stack (which crashed jax 0.10.2's XLA:CPU with
+    mpc: it now runs two copies) agrees with `evaluate` on the same draws, within the
+    latter's 95% CI: the vmapped planner's float32 rounding differs, and its decisions
+    (accepted descent steps) with it, so the two are not bit-identical."""
+    from sc3jax.evaluation import evaluate_stacked
+    from sc3jax.loop.scenario import stack
+
+    s = paper_scenario(B_max=40e3)
+    key = jax.random.PRNGKey(0)
+    summary = jax.device_get(evaluate_stacked(stack([s]), "mpc", key, 16))
+    single = evaluate(s, "mpc", key, 16)
+    assert summary["cost"].shape == (1,) and np.isfinite(summary["cost"][0])
+    assert abs(summary["cost"][0] - single.cost_mean) < single.cost_ci95

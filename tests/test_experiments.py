@@ -221,11 +221,13 @@ def test_scheduling(runs, root):
 def test_algorithms(runs, root):
     payload = _run(runs, root, "algorithms")
     rows = _read_csv(root / "algorithms" / "algorithms.csv")
-    assert {r["algorithm"] for r in rows} == {"ppo", "sac", "td3"}
+    assert {r["algorithm"] for r in rows} == {"ppo", "apg", "sac", "td3"}
     evals = [r for r in rows if r["env_steps"] == "eval"]
-    assert len(evals) == 3 and all(math.isfinite(float(r["cost"])) for r in evals)
-    assert [e["scheme"] for e in payload["evaluation"]] == ["equal", "ppo_seed0", "sac_seed0",
-                                                           "td3_seed0"]  # fmt: skip
+    assert len(evals) == 4 and all(math.isfinite(float(r["cost"])) for r in evals)
+    assert [e["scheme"] for e in payload["evaluation"]] == ["equal", "ppo_seed0", "apg_seed0",
+                                                           "sac_seed0", "td3_seed0"]  # fmt: skip
+    curve = [r for r in rows if r["env_steps"] != "eval"]
+    assert all(float(r["wall_seconds"]) > 0 for r in curve)
     assert (root / "algorithms" / "algorithms.png").stat().st_size > 0
 
 

@@ -157,6 +157,37 @@ def test_drl_grid_equals_single_train_and_evaluate(tmp_path):
         )
 
 
+def test_drl_runner_refuses_two_learners_of_one_name():
+    config = agents.APGConfig(total_steps=64, num_envs=4, window=8)
+    with pytest.raises(ValueError, match="row names must differ"):
+        drl_runner(config, also={"drl": config})
+
+
+@pytest.mark.slow  # trains PPO and APG agents in one program, then APG alone
+def test_two_learners_in_one_sweep_are_each_its_own_run(tmp_path):
+    """PPO as "drl" and APG as "apg" in one drl hook: each has its pooled and per-seed rows,
+    APG's equal a sweep of APG alone on the same keys and draws; the bound plans with both."""
+    from sc3jax.agents import ppo
+
+    ppo_config = ppo.PPOConfig(total_steps=256, num_steps=128, minibatch_size=64, epochs=1)
+    apg_config = agents.APGConfig(total_steps=2 * 64, num_envs=8, window=8, hidden=16)
+    grid = Grid(axes={"B_max": (40e3, 60e3)})
+    kw = dict(episodes=8, chunk_size=2, progress=False)
+    both = drl_runner(ppo_config, seeds=2, episodes=8, also={"apg": apg_config})
+    rows = run_sweep(grid, ["drl", "greedy", "prescient"], tmp_path / "both", drl=both, **kw)
+    names = [r["scheme"] for r in rows[:10]]
+    assert names == ["drl", "drl", "drl_seed0", "drl_seed0", "drl_seed1", "drl_seed1",
+                     "apg", "apg", "apg_seed0", "apg_seed0"]  # fmt: skip
+    assert {"greedy", "prescient", "apg_seed1"} <= {r["scheme"] for r in rows}
+    alone = drl_runner(apg_config, seeds=2, episodes=8, name="apg")
+    single = run_sweep(grid, ["drl"], tmp_path / "alone", drl=alone, **kw)
+    for name in ("apg", "apg_seed0", "apg_seed1"):
+        got = [r["cost_mean"] for r in rows if r["scheme"] == name]
+        want = [r["cost_mean"] for r in single if r["scheme"] == name]
+        np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert both.settings["also"]["apg"]["agent"] == "apg"
+
+
 @pytest.fixture
 def counting_scheme():
     """A registered scheme ("equal" allocation) that counts how often it is traced."""

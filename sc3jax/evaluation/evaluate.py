@@ -273,6 +273,12 @@ def evaluate_timed(
     return result, compiled_at - start, done - compiled_at
 
 
+#: Fewest scenarios a stacked evaluation runs at once (per device): jax 0.10.2's XLA:CPU
+#: crashes (SIGSEGV) running a planner over a stack of one scenario (mpc, 16 episodes;
+#: fine on jax 0.9.2, and with two), so a single one is evaluated as two copies.
+MIN_STACK = 2
+
+
 def evaluate_stacked(
     scenarios: Scenario,
     scheme: str | Scheme | BoundScheme,
@@ -288,7 +294,12 @@ def evaluate_stacked(
     keys in the same program, so a sweep need not evaluate them again.
     """
     check_episodes(episodes, scenarios)
+    single = scenarios.Phi.shape[0] == 1
+    if single:  # two copies, one kept: see `MIN_STACK`
+        scenarios = jax.tree.map(lambda a: jnp.concatenate([a] * MIN_STACK), scenarios)
     summary, starts = _evaluate_jit(scenarios, bind(scheme), key, episodes, True)
+    if single:
+        summary, starts = jax.tree.map(lambda a: a[:1], (summary, starts))
     return (summary, starts) if with_starts else summary
 
 

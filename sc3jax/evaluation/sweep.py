@@ -19,7 +19,7 @@ import itertools
 import json
 import math
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +29,7 @@ import numpy as np
 
 from sc3jax import agents, devices
 from sc3jax.evaluation.evaluate import (
+    MIN_STACK,
     check_episodes,
     episode_metrics,
     evaluate_stacked,
@@ -191,7 +192,8 @@ def run_sweep(
     stops early (to test resuming). Every row of a scheme gets its paired difference to
     `paired_vs` on the same draws (`paired_vs`, `diff_mean`, `diff_ci95`, `verdict`;
     when that scheme is evaluated). `drl(points, scenarios, key, bounds) -> (rows, costs)`
-    trains and evaluates agents on a chunk when "drl" is among the schemes; it also
+    trains and evaluates agents on a chunk when "drl" is among the schemes (the names of
+    its further learners, `drl.names`, may be listed too, to place their rows); it also
     evaluates the `prescient` bounds among the schemes (`bounds`, names), with the trained
     agents among their starts, so that no agent of the sweep beats the bound's optimiser
     on its objective. A scheme among a bound's registered starts (greedy, mpc) takes its rows
@@ -204,12 +206,13 @@ def run_sweep(
     """
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size: must be an integer >= 1, got {chunk_size!r}")
+    learned = {"drl", *getattr(drl, "names", ())}  # row names of the drl hook's agents
     for name in schemes:
-        if name != "drl":
+        if name not in learned:
             get_scheme(name)
     if "drl" in schemes and drl is None:
         raise ValueError("schemes: 'drl' needs a trainer (use sc3jax.evaluation.sweep.drl_runner)")
-    bounds = [n for n in schemes if "drl" in schemes and _is_bound(n)]
+    bounds = [n for n in schemes if "drl" in schemes and n not in learned and _is_bound(n)]
     points = grid.points()
     scenarios = [grid.scenario(p) for p in points]  # validates every point before compiling
     check_episodes(episodes, scenarios[0], points=min(chunk_size, len(points)))
@@ -217,11 +220,14 @@ def run_sweep(
     chunk_dir = out_dir / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
     mesh = devices.batch_mesh()
-    chunk_size = devices.padded_size(chunk_size, mesh)  # divides over the devices
+    # divides over the devices, at least MIN_STACK points on each (jax 0.10's XLA:CPU
+    # crash on a stack of one, `evaluate.MIN_STACK`)
+    chunk_size = devices.padded_size(max(chunk_size, MIN_STACK * mesh.size), mesh)
     payload = {"grid": grid.to_dict(), "schemes": list(schemes), "seed": seed,
                "episodes": episodes, "chunk_size": chunk_size,
                "drl": getattr(drl, "settings", None)}  # fmt: skip
-    family_settings = {n: s for n in schemes if (s := _family_settings(n)) is not None}
+    family_settings = {n: s for n in schemes
+                       if n not in learned and (s := _family_settings(n)) is not None}  # fmt: skip
     if family_settings:  # a family's defaults (e.g. prescient's descents) change its rows
         payload["family_settings"] = family_settings
     fingerprint = _fingerprint(payload)
@@ -251,7 +257,7 @@ def run_sweep(
             drl_rows, drl_costs = drl(chunk_points, stacked, key, bounds)
             chunk_rows += drl_rows
             costs.update(drl_costs)
-        for name in [n for n in schemes if _is_bound(n) and n not in bounds]:
+        for name in [n for n in schemes if n not in learned and _is_bound(n) and n not in bounds]:
             summary, starts = devices.to_host(
                 evaluate_stacked(stacked, name, key, episodes, with_starts=True)
             )
@@ -259,7 +265,7 @@ def run_sweep(
                 chunk_rows += _rows(chunk_points, scheme, scheme_summary, seeds=1)
                 costs[scheme] = scheme_summary["episode_cost"]
         for name in schemes:
-            if name == "drl" or name in costs:
+            if name in learned or name in costs:
                 continue  # trained by drl, or a bound or a bound's start (its own episodes)
             summary = devices.to_host(evaluate_stacked(stacked, name, key, episodes))
             chunk_rows += _rows(chunk_points, name, summary, seeds=1)
@@ -385,25 +391,33 @@ def _pool_seeds(metrics: dict[str, Array], points: int, seeds: int) -> dict[str,
     return pooled
 
 
-@functools.partial(jax.jit, static_argnames=("config", "episodes", "points", "seeds", "bounds"))
-def _train_and_evaluate(keys, scenarios, eval_key, hyperparameters, config, episodes, points,
+@functools.partial(jax.jit, static_argnames=("learners", "episodes", "points", "seeds", "bounds"))
+def _train_and_evaluate(keys, scenarios, eval_key, hyperparameters, learners, episodes, points,
                         seeds, bounds=()):  # fmt: skip
-    states, curves = agents.train_many(keys, scenarios, config,
-                                       hyperparameters=hyperparameters)  # fmt: skip
+    """Train every (name, config) of `learners` on the chunk (one program), evaluate each
+    agent, and the `bounds` with every trained agent among their starts."""
+    per_seed, pooled, by_point = {}, {}, {}
+    for name, config in learners:
+        states, _ = agents.train_many(keys, scenarios, config,
+                                      hyperparameters=hyperparameters[name])  # fmt: skip
 
-    def metrics_of(state, scn):
-        return episode_metrics(scn, agents.agent_scheme(state, config), eval_key, episodes)
+        def metrics_of(state, scn, config=config):
+            return episode_metrics(scn, agents.agent_scheme(state, config), eval_key, episodes)
 
-    metrics = jax.vmap(metrics_of)(states, scenarios)
-    per_seed = jax.vmap(summarize)(metrics)
-    pooled = jax.vmap(summarize)(_pool_seeds(metrics, points, seeds))
-    by_point = jax.tree.map(lambda a: a.reshape(points, seeds, *a.shape[1:]), states)
+        metrics = jax.vmap(metrics_of)(states, scenarios)
+        per_seed[name] = jax.vmap(summarize)(metrics)
+        pooled[name] = jax.vmap(summarize)(_pool_seeds(metrics, points, seeds))
+        pooled[name]["episode_cost"] = masked_episode_cost(_pool_seeds(metrics, points, seeds))
+        by_point[name] = jax.tree.map(lambda a: a.reshape(points, seeds, *a.shape[1:]), states)
     point_scenarios = jax.tree.map(lambda a: a[::seeds], scenarios)
 
-    def bound_summary(name, point_states, scn):
-        trained = tuple(agents.as_scheme(jax.tree.map(lambda a, i=i: a[i], point_states), config,
-                                         f"drl_seed{i}") for i in range(seeds))  # fmt: skip
-        bound = bind(name).replace(params=trained)
+    def bound_summary(bound_name, point_states, scn):
+        trained = tuple(
+            agents.as_scheme(jax.tree.map(lambda a, i=i: a[i], point_states[name]), config,
+                             f"{name}_seed{i}")
+            for name, config in learners for i in range(seeds)
+        )  # fmt: skip
+        bound = bind(bound_name).replace(params=trained)
         metrics, starts = episode_metrics(scn, bound, eval_key, episodes, with_starts=True)
         agent_names = {agent.name for agent in trained}  # the agents have their own rows
         others = {n: summarize_with_costs(m) for n, m in starts.items() if n not in agent_names}
@@ -413,8 +427,7 @@ def _train_and_evaluate(keys, scenarios, eval_key, hyperparameters, config, epis
         name: jax.vmap(functools.partial(bound_summary, name))(by_point, point_scenarios)
         for name in bounds
     }
-    pooled["episode_cost"] = masked_episode_cost(_pool_seeds(metrics, points, seeds))
-    return states, curves, per_seed, pooled, bound_summaries
+    return per_seed, pooled, bound_summaries
 
 
 def point_hyperparameters(
@@ -442,6 +455,7 @@ def drl_runner(
     episodes: int = 1000,
     train_seed: int = 0,
     name: str = "drl",
+    also: Mapping[str, Any] | None = None,
 ):
     """The `drl` hook of `run_sweep`: trains `seeds` agents of `config` (any registered
     agent's config) per grid point (one vmapped program over points × seeds), evaluates
@@ -449,7 +463,15 @@ def drl_runner(
     returns rows `name` (per-episode costs averaged over seeds, CI over episodes) and
     `<name>_seed<i>`, and the rows of the `bounds` and of their registered start schemes.
     For PPO, `config.action` picks the action type (e.g. name="scheduling" with
-    action="scheduling")."""
+    action="scheduling").
+
+    `also` ({row name: config}) trains further learned allocators in the same program,
+    on the same keys and draws, with rows of their own (e.g. the paper's PPO as "drl" and
+    the default agent as "apg"); every trained agent is among the bounds' starts. Agent
+    grid axes must then be traceable settings of every config."""
+    learners = ((name, config), *(also or {}).items())
+    if len({n for n, _ in learners}) != len(learners):
+        raise ValueError(f"drl_runner: row names must differ, got {[n for n, _ in learners]}")
 
     def run(
         points: list[dict], stacked: Scenario, key: Array, bounds: Sequence[str] = ()
@@ -458,16 +480,18 @@ def drl_runner(
         reps = jax.tree.map(lambda a: jnp.repeat(a, seeds, axis=0), stacked)
         seed_keys = jax.random.split(jax.random.key(train_seed), seeds)
         keys = seed_keys[jnp.tile(jnp.arange(seeds), P)]
-        hyperparameters = point_hyperparameters(points, P, seeds, config)
-        _, curves, per_seed, pooled, bound_summaries = _train_and_evaluate(
-            keys, reps, key, hyperparameters, config, episodes, P, seeds, tuple(bounds)
-        )
-        per_seed, pooled, bound_summaries = devices.to_host((per_seed, pooled, bound_summaries))
-        rows = _rows(points, name, {k: v[: len(points)] for k, v in pooled.items()}, seeds)
-        for i in range(seeds):
-            sub = {k: v[i::seeds][: len(points)] for k, v in per_seed.items()}
-            rows += _rows(points, f"{name}_seed{i}", sub, seeds=1)
-        costs = {name: pooled["episode_cost"]}
+        hyperparameters = {n: point_hyperparameters(points, P, seeds, c) for n, c in learners}
+        per_seed, pooled, bound_summaries = devices.to_host(_train_and_evaluate(
+            keys, reps, key, hyperparameters, learners, episodes, P, seeds, tuple(bounds)
+        ))  # fmt: skip
+        rows, costs = [], {}
+        for learner, _ in learners:
+            rows += _rows(points, learner, {k: v[: len(points)] for k, v in
+                                            pooled[learner].items()}, seeds)  # fmt: skip
+            for i in range(seeds):
+                sub = {k: v[i::seeds][: len(points)] for k, v in per_seed[learner].items()}
+                rows += _rows(points, f"{learner}_seed{i}", sub, seeds=1)
+            costs[learner] = pooled[learner]["episode_cost"]
         for bound, (summary, starts) in bound_summaries.items():
             for scheme, scheme_summary in {bound: summary, **starts}.items():
                 if scheme not in costs:
@@ -480,4 +504,10 @@ def drl_runner(
                     "train_seed": train_seed, "name": name}  # fmt: skip
     if not isinstance(config, agents.PPOConfig):  # PPO's fingerprint predates the agent tag
         run.settings["agent"] = agents.spec_of(config).name
+    run.names = tuple(n for n, _ in learners)  # `run_sweep` schemes that name these rows
+    if also:
+        run.settings["also"] = {
+            n: {"agent": agents.spec_of(c).name, "config": dataclasses.asdict(c)}
+            for n, c in also.items()
+        }
     return run
