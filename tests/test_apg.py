@@ -7,11 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import agents, env, paper_scenario
+from sc3jax import agents, env, paper_scenario, schemes
 from sc3jax.agents import apg
 from sc3jax.deploy.export import export_actor_npz, numpy_actor
 from sc3jax.evaluation.evaluate import evaluate, paired_difference
 from sc3jax.loop.wrappers import action_to_bandwidth
+from sc3jax.schemes import planning
 
 SMALL = {"num_envs": 3, "window": 5, "hidden": 8}
 
@@ -151,3 +152,38 @@ def test_vmapped_seeds_equal_single_runs():
         for a, b in zip(jax.tree.leaves(agents.select_agent(states, i).actor_params),
                         jax.tree.leaves(state.actor_params), strict=True):  # fmt: skip
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def _share_error(state, scenario, config, teacher, key):
+    """Mean L1 distance between the actor's and the teacher's shares on the states a
+    fresh window of the actor visits (held out: keys no training step used)."""
+    keys = jax.random.split(key, config.batch_size).reshape(config.window, config.num_envs)
+    _, (_, records) = apg.window_loss(state.actor_params, state.obs_stats, state.env_state,
+                                      keys, scenario, config)  # fmt: skip
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), records)
+    mine = action_to_bandwidth(apg.actor_action(state.actor_params, flat["obs"],
+                                                state.obs_stats, config), 1.0)  # fmt: skip
+    B = jax.vmap(schemes.get_scheme(teacher), in_axes=(0, 0, None))(
+        jax.random.split(key, config.batch_size), flat["state"], scenario
+    )
+    return float(jnp.mean(jnp.sum(jnp.abs(mine - planning.bandwidth_shares(B)), axis=-1)))
+
+
+def test_distilled_actor_reproduces_the_teacher_on_held_out_states():
+    """100 DAgger steps with greedy as the teacher: on states the distilled actor visits
+    under fresh keys its shares are within 0.3 (mean L1 over the K shares; the fresh
+    actor, the equal split, is 0.86 away) of greedy's; a bound cannot teach."""
+    s = paper_scenario(B_max=50e3)
+    config = apg.APGConfig(total_steps=16 * 8, num_envs=16, window=8, learning_rate=3e-3)
+    state, metrics = apg.distill(jax.random.key(0), s, config, teacher="greedy", updates=100)
+    loss = np.asarray(metrics["distill_loss"])
+    assert loss.shape == (100,) and loss[-5:].mean() < 0.5 * loss[:5].mean()
+    fresh = apg.init_state(jax.random.key(0), s, config)
+    held_out = jax.random.key(99)
+    before = _share_error(fresh, s, config, "greedy", held_out)
+    after = _share_error(state, s, config, "greedy", held_out)
+    assert after < 0.3 and after < 0.4 * before, (before, after)
+    tuned, _ = apg.fine_tune(state, s, config)
+    assert int(tuned.update) == config.num_updates
+    with pytest.raises(ValueError, match="teacher: must be a causal scheme"):
+        apg.distill(jax.random.key(0), s, config, teacher="prescient", updates=1)

@@ -35,6 +35,10 @@ cost itself, as SHAC (Xu et al. 2022) and brax's APG do for physics:
 - optional observation normalisation (running statistics updated after each window, held
   constant inside it, as PPO's `normalize_obs`).
 
+Learn the planner, deploy the network: `distill(key, scenario, config, teacher="mpc")`
+trains a fresh actor to reproduce a planner's shares on the states it visits itself
+(DAgger), and `fine_tune(state, scenario, config)` continues with the analytic gradient.
+
 No critic: the window's expected costs are the whole objective (SHAC's learned tail value
 is left out: at 100 kHz a window of 32 cycles trained no better than 16, model §6.3).
 Everything runs as one `lax.scan` over gradient steps inside one `jit`; `train` is a pure
@@ -44,6 +48,7 @@ function of (key, scenario): `jax.vmap` over seeds and stacked scenarios works.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -57,6 +62,7 @@ from sc3jax.agents.core import (
     as_typed_key,
     masked_mean,
     report_every,
+    scan_records,
     scanned_train,
 )
 from sc3jax.agents.networks import HIDDEN, dummy_observation
@@ -68,6 +74,7 @@ from sc3jax.loop.reward import cost_floor
 from sc3jax.loop.scenario import Scenario
 from sc3jax.loop.wrappers import action_to_bandwidth, with_auto_reset
 from sc3jax.schemes import planning
+from sc3jax.schemes.registry import BoundScheme, Scheme, get_scheme
 
 Array = jax.Array
 Params = Any
@@ -186,7 +193,8 @@ def differentiable_cycle(
 
     Returns:
       (next state, with P_{t+1|t} from the differentiable recursion unless the episode
-      was reset; record: expected_cost tr(M P_t), cost c_t, done, obs).
+      was reset; record: expected_cost tr(M P_t), cost c_t, done, obs, and the state
+      the cycle started from).
     """
     s = scenario
     obs = observe(env_state, s)
@@ -195,7 +203,7 @@ def differentiable_cycle(
     next_state, _, _, done, info = with_auto_reset(step_bandwidth)(key, env_state, B, s)
     P_next = jnp.where(done, next_state.P, planning.predict(P_post, s))
     record = {"expected_cost": planning.expected_cost(P_post, s), "cost": info["cost"],
-              "done": done, "obs": obs}  # fmt: skip
+              "done": done, "obs": obs, "state": env_state}  # fmt: skip
     return next_state.replace(P=P_next), record
 
 
@@ -287,6 +295,68 @@ def _episode_returns(
 def make_step(config: APGConfig) -> Callable[[TrainState, Scenario], tuple[TrainState, dict]]:
     """``step(state, scenario)``: one `update_step`, one metrics record."""
     return lambda state, scenario: update_step(state, scenario, config)
+
+
+# --------------------------------------------------------------------------- distillation
+
+
+def distill_step(
+    state: TrainState, scenario: Scenario, config: APGConfig, teacher: Scheme
+) -> tuple[TrainState, dict[str, Array]]:
+    """One DAgger step: the current actor drives the environments for a window (as in
+    `update_step`); the teacher (a planner, e.g. mpc) labels every visited state with its
+    bandwidth shares; one Adam step on the mean squared difference between the actor's
+    shares (a_k + 1) / Σ(a_i + 1) and the teacher's B_k / Σ B_i."""
+    key, k_env, k_teacher = jax.random.split(state.key, 3)
+    keys = jax.random.split(k_env, config.batch_size).reshape(config.window, config.num_envs)
+    _, (env_state, records) = window_loss(
+        state.actor_params, state.obs_stats, state.env_state, keys, scenario, config
+    )
+    visited = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), records["state"])
+    obs = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), records["obs"])
+    teacher_keys = jax.random.split(k_teacher, config.batch_size)
+    B = jax.vmap(teacher, in_axes=(0, 0, None))(teacher_keys, visited, scenario)
+    target = planning.bandwidth_shares(B)
+
+    def loss(params: Params) -> Array:
+        shares = action_to_bandwidth(actor_action(params, obs, state.obs_stats, config), 1.0)
+        return jnp.mean(jnp.sum((shares - target) ** 2, axis=-1))
+
+    value, grads = jax.value_and_grad(loss)(state.actor_params)
+    updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.actor_params)
+    stats = state.obs_stats.update(obs) if config.normalize_obs else state.obs_stats
+    ep_ret, ep_len, _, _ = _episode_returns(state, records)
+    state = state.replace(actor_params=optax.apply_updates(state.actor_params, updates),
+                          opt_state=opt_state, obs_stats=stats, env_state=env_state,
+                          episode_return=ep_ret, episode_length=ep_len, key=key)  # fmt: skip
+    return state, {"distill_loss": value, "expected_cost": cost_floor(scenario)
+                   + jnp.mean(records["expected_cost"])}  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnames=("config", "teacher", "updates"))
+def distill(
+    key: Array, scenario: Scenario, config: APGConfig, teacher: str = "mpc", updates: int = 50
+) -> tuple[TrainState, dict[str, Array]]:
+    """Learn the planner, deploy the network (DAgger): a fresh actor, then `updates`
+    `distill_step`s with the registered scheme `teacher` as the label of every state the
+    actor visits. Continue with `fine_tune` (the analytic gradient from there).
+
+    Returns:
+      (train state, metrics (updates,): distill_loss, expected_cost of the rollouts).
+    """
+    scheme = get_scheme(teacher)
+    if isinstance(scheme, BoundScheme):  # a non-causal bound plans whole episodes
+        raise ValueError(f"teacher: must be a causal scheme (e.g. mpc, greedy), got {teacher!r}")
+    step = lambda s, _: distill_step(s, scenario, config, scheme)  # noqa: E731
+    return jax.lax.scan(step, init_state(key, scenario, config), None, length=updates)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def fine_tune(
+    state: TrainState, scenario: Scenario, config: APGConfig
+) -> tuple[TrainState, dict[str, Array]]:
+    """`config.num_updates` APG gradient steps from `state` (e.g. a `distill`ed actor)."""
+    return scan_records(make_step(config), state, scenario, config.num_updates)
 
 
 def policy_params(state: TrainState) -> tuple[Params, RunningStats]:
