@@ -2,7 +2,7 @@
 
     python -m experiments.best_learned [--quick] [--out DIR] [--seed 0]
         [--groups paper T2ms p-1dBW k10] [--seeds 3] [--episodes 1000]
-        [--k10-episodes 300] [--steps 400000]
+        [--k10-episodes 300] [--steps 400000] [--distill-steps 0]
 
 For every point of the groups below, `--seeds` APG agents (`agents.APGConfig`, the
 defaults, `--steps` env steps; training seeds `--seed` + i) are trained in one vmapped
@@ -10,12 +10,14 @@ program per group, then each seed and the schemes `greedy`, `mpc` and `prescient
 non-causal bound) are evaluated on the same `--episodes` episodes (evaluation key
 `--seed` + 1, never a training key). Reported per point and seed: the paired difference
 seed − greedy and seed − mpc (mean, 95% CI, verdict), and every scheme's gap to prescient.
+With `--distill-steps N`, also "apgd": each seed distilled from mpc (`apg.distill`, N
+DAgger steps) then fine-tuned with the analytic gradient for the same `--steps`.
 
 Groups (model §5): "paper" B_max ∈ {20, 30, 40, 50, 60, 80, 100} kHz on the paper
-default; "T2ms" T = 2 ms and "p-1dBW" p = −1 dBW, both at 50 kHz; "k10" the K = n = 10
-system at B_max ∈ {75, 100, 150, 200} kHz with `--k10-episodes` episodes (mpc costs
-~25 ms per env-cycle there, experiments/k10.py). Writes best_learned.{csv,json} to DIR
-(runs/best_learned).
+default ("paper100": its 100 kHz point alone); "T2ms" T = 2 ms and "p-1dBW" p = −1 dBW,
+both at 50 kHz; "k10" the K = n = 10 system at B_max ∈ {75, 100, 150, 200} kHz with
+`--k10-episodes` episodes (mpc costs ~25 ms per env-cycle there, experiments/k10.py).
+Writes best_learned.{csv,json} to DIR (runs/best_learned).
 """
 
 from __future__ import annotations
@@ -30,14 +32,16 @@ from sc3jax.files import atomic_target
 NAME = "best_learned"
 GROUPS: dict[str, dict[str, Any]] = {
     "paper": {"axes": {"B_max": (20e3, 30e3, 40e3, 50e3, 60e3, 80e3, 100e3)}},
+    "paper100": {"axes": {"B_max": (100e3,)}},  # the paper point where APG ties mpc
     "T2ms": {"axes": {"T": (2e-3,), "B_max": (50e3,)}},
     "p-1dBW": {"axes": {"p_dbw": (-1.0,), "B_max": (50e3,)}},
     "k10": {"axes": {"B_max": (75e3, 100e3, 150e3, 200e3)}, "system": "k10"},
 }
 QUICK_AXES = {"paper": {"B_max": (50e3,)}, "k10": {"B_max": (100e3,)},
-              **{name: GROUPS[name]["axes"] for name in ("T2ms", "p-1dBW")}}  # fmt: skip
-QUICK = {"seeds": 2, "episodes": 16, "k10_episodes": 8, "steps": 2048}
-FULL = {"seeds": 3, "episodes": 1000, "k10_episodes": 300, "steps": 400_000}
+              **{n: GROUPS[n]["axes"] for n in ("paper100", "T2ms", "p-1dBW")}}  # fmt: skip
+QUICK = {"seeds": 2, "episodes": 16, "k10_episodes": 8, "steps": 2048, "distill_steps": 0}
+FULL = {"seeds": 3, "episodes": 1000, "k10_episodes": 300, "steps": 400_000,
+        "distill_steps": 0}  # fmt: skip
 REFERENCES = ("greedy", "mpc")
 BOUND = "prescient"
 
@@ -53,16 +57,15 @@ def _parse(argv: Sequence[str] | None):
     for name, value in budget.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-        if getattr(args, name) < (2 if "episodes" in name else 1):
-            raise SystemExit(f"--{name.replace('_', '-')}: must be >= "
-                             f"{2 if 'episodes' in name else 1}")  # fmt: skip
+        low = 2 if "episodes" in name else 0 if name == "distill_steps" else 1
+        if getattr(args, name) < low:
+            raise SystemExit(f"--{name.replace('_', '-')}: must be >= {low}")
     return args
 
 
 def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]:
     """Train the group's agents (one program), evaluate them and the references."""
     import jax
-    import numpy as np
 
     from sc3jax import agents
     from sc3jax.evaluation import evaluate, paired_difference
@@ -86,6 +89,15 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
         jax.block_until_ready(metrics)
     print(f"[{name}] trained {len(points)} x {seeds} APG agents in {train_timer.seconds:.0f} s",
           flush=True)  # fmt: skip
+    learned = [("apg", states)]
+    if args.distill_steps:
+        with setup.Timer() as distill_timer:
+            learned.append(("apgd", _distilled(all_keys, stacked, config, args.distill_steps)))
+        print(
+            f"[{name}] distilled mpc ({args.distill_steps} steps) and fine-tuned "
+            f"{len(points)} x {seeds} agents in {distill_timer.seconds:.0f} s",
+            flush=True,
+        )
     eval_key = jax.random.key(args.seed + 1)
     rows = []
     for i, (point, scenario) in enumerate(zip(points, scenarios, strict=True)):
@@ -97,29 +109,42 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
                          "cost_ci95": refs[r].cost_ci95, "diverged": refs[r].diverged,
                          "gap_to_prescient": refs[r].cost_mean - bound,
                          "episodes": episodes})  # fmt: skip
-        for j in range(seeds):
-            state = agents.select_agent(states, i * seeds + j)
-            result = evaluate(scenario, agents.as_scheme(state, config, f"apg_seed{j}"),
-                              eval_key, episodes)  # fmt: skip
-            row = {"group": name, **point, "scheme": f"apg_seed{j}",
-                   "cost_mean": result.cost_mean, "cost_ci95": result.cost_ci95,
-                   "diverged": result.diverged, "gap_to_prescient": result.cost_mean - bound,
-                   "episodes": episodes,
-                   "train_expected_cost_last": float(np.asarray(metrics["expected_cost"])
-                                                     [i * seeds + j, -1])}  # fmt: skip
-            for r in REFERENCES:
-                d = paired_difference(result, refs[r])
-                row[f"vs_{r}_mean"], row[f"vs_{r}_ci95"] = d.diff_mean, d.diff_ci95
-                row[f"vs_{r}"] = paired_verdict(d.diff_mean, d.diff_ci95)
-            rows.append(row)
-        verdicts = [(row["vs_greedy"], row["vs_mpc"]) for row in rows[-seeds:]]
-        print(f"[{name}] {point}: greedy {refs['greedy'].cost_mean:.4g}, mpc "
-              f"{refs['mpc'].cost_mean:.4g}, prescient {bound:.4g}, apg seeds "
-              f"{[round(r['cost_mean'], 4) for r in rows[-seeds:]]} vs (greedy, mpc) "
-              f"{verdicts} ({t.seconds:.0f} s references)", flush=True)  # fmt: skip
+        for label, trained in learned:
+            for j in range(seeds):
+                state = agents.select_agent(trained, i * seeds + j)
+                scheme = agents.as_scheme(state, config, f"{label}_seed{j}")
+                result = evaluate(scenario, scheme, eval_key, episodes)
+                row = {"group": name, **point, "scheme": f"{label}_seed{j}",
+                       "cost_mean": result.cost_mean, "cost_ci95": result.cost_ci95,
+                       "diverged": result.diverged, "episodes": episodes,
+                       "gap_to_prescient": result.cost_mean - bound}  # fmt: skip
+                for r in REFERENCES:
+                    d = paired_difference(result, refs[r])
+                    row[f"vs_{r}_mean"], row[f"vs_{r}_ci95"] = d.diff_mean, d.diff_ci95
+                    row[f"vs_{r}"] = paired_verdict(d.diff_mean, d.diff_ci95)
+                rows.append(row)
+            verdicts = [(row["vs_greedy"], row["vs_mpc"]) for row in rows[-seeds:]]
+            print(f"[{name}] {point}: greedy {refs['greedy'].cost_mean:.4g}, mpc "
+                  f"{refs['mpc'].cost_mean:.4g}, prescient {bound:.4g}, {label} seeds "
+                  f"{[round(r['cost_mean'], 4) for r in rows[-seeds:]]} vs (greedy, mpc) "
+                  f"{verdicts} ({t.seconds:.0f} s references)", flush=True)  # fmt: skip
     budget[name] = {"points": len(points), "episodes": episodes,
                     "train_seconds": train_timer.seconds}  # fmt: skip
     return rows
+
+
+def _distilled(keys, scenarios, config, steps: int):
+    """`apg.distill` from mpc for `steps` DAgger steps, then `apg.fine_tune` (the same
+    budget as APG from scratch), vmapped over the agents (keys, stacked scenarios)."""
+    import jax
+
+    from sc3jax.agents import apg
+
+    def one(key, scenario):
+        state, _ = apg.distill(key, scenario, config, teacher="mpc", updates=steps)
+        return apg.fine_tune(state, scenario, config)[0]
+
+    return jax.block_until_ready(jax.vmap(one)(keys, scenarios))
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -135,7 +160,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)
-    learned = [r for r in rows if r["scheme"].startswith("apg")]
+    learned = [r for r in rows if r["scheme"].startswith("apg_")]
     summary = {r: sum(x[f"vs_{r}"] == "beats" for x in learned) for r in REFERENCES}
     payload = {"rows": rows, "beats": summary, "agents": len(learned),
                "run": clock.info(args.quick, budget), "seed": args.seed}  # fmt: skip
