@@ -27,7 +27,9 @@ def _window(scenario, config, seed=0):
     return state, keys.reshape(config.window, config.num_envs)
 
 
-@pytest.mark.parametrize("mode", ["innovation", "second_moment"])
+@pytest.mark.parametrize(
+    "mode", ["innovation", pytest.param("second_moment", marks=pytest.mark.slow)]
+)  # the second mode compiles the window again
 def test_window_gradient_matches_finite_differences(x64, mode):
     """d(window loss)/dθ along a random direction equals the central difference, float64:
     the gradient is exact, through P, the simulated x̂ and every later allocation."""
@@ -75,15 +77,15 @@ def test_differentiable_covariance_is_the_environments(x64):
 
 
 def test_non_finite_gradient_skips_the_step():
-    """A NaN gradient leaves the actor as it was (optax.apply_if_finite)."""
-    s = paper_scenario()
-    config = apg.APGConfig(total_steps=15, **SMALL)
-    state, _ = _window(s, config)
-    tx = apg.make_optimizer(config)
-    nan = jax.tree.map(lambda p: jnp.full_like(p, jnp.nan), state.actor_params)
-    updates, _ = tx.update(nan, state.opt_state, state.actor_params)
-    for u in jax.tree.leaves(updates):
-        assert np.all(np.asarray(u) == 0)
+    """A NaN gradient leaves the parameters as they were (optax.apply_if_finite); a
+    finite one moves them."""
+    tx = apg.make_optimizer(apg.APGConfig(total_steps=15, **SMALL))
+    params = {"w": jnp.ones(3)}
+    opt_state = tx.init(params)
+    updates, opt_state = tx.update({"w": jnp.array([1.0, jnp.nan, 0.0])}, opt_state, params)
+    assert np.all(np.asarray(updates["w"]) == 0)
+    updates, _ = tx.update({"w": jnp.ones(3)}, opt_state, params)
+    assert np.all(np.asarray(updates["w"]) < 0)
 
 
 def test_config_is_checked():
@@ -95,6 +97,7 @@ def test_config_is_checked():
         apg.APGConfig(learning_rate=float("nan"))
 
 
+@pytest.mark.slow  # compiles a trainer of its own
 def test_progress_line(capfd):
     """progress_every=1 prints the host progress line (steps of the total, mean cost)."""
     config = apg.APGConfig(total_steps=2 * 32, num_envs=4, window=8, hidden=8, progress_every=1)
@@ -169,6 +172,7 @@ def _share_error(state, scenario, config, teacher, key):
     return float(jnp.mean(jnp.sum(jnp.abs(mine - planning.bandwidth_shares(B)), axis=-1)))
 
 
+@pytest.mark.slow  # compiles the DAgger step with greedy as the teacher
 def test_distilled_actor_reproduces_the_teacher_on_held_out_states():
     """100 DAgger steps with greedy as the teacher: on states the distilled actor visits
     under fresh keys its shares are within 0.3 (mean L1 over the K shares; the fresh
