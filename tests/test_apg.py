@@ -40,12 +40,13 @@ def test_window_gradient_matches_finite_differences(x64, mode):
         lambda p: jax.random.normal(jax.random.key(7), p.shape, p.dtype), state.actor_params
     )
 
-    def loss_along(step: float) -> jax.Array:
-        params = jax.tree.map(lambda p, d: p + step * d, state.actor_params, direction)
-        return apg.window_loss(params, state.obs_stats, state.env_state, keys, s, config)[0]
+    loss = jax.jit(lambda p: apg.window_loss(p, state.obs_stats, state.env_state, keys, s,
+                                             config)[0])  # fmt: skip
 
-    grad = jax.grad(lambda p: apg.window_loss(p, state.obs_stats, state.env_state, keys, s,
-                                              config)[0])(state.actor_params)  # fmt: skip
+    def loss_along(step: float) -> jax.Array:
+        return loss(jax.tree.map(lambda p, d: p + step * d, state.actor_params, direction))
+
+    grad = jax.jit(jax.grad(loss))(state.actor_params)
     analytic = sum(jnp.vdot(g, d) for g, d in
                    zip(jax.tree.leaves(grad), jax.tree.leaves(direction), strict=True))  # fmt: skip
     eps = 1e-6
@@ -61,15 +62,22 @@ def test_differentiable_covariance_is_the_environments(x64):
     config = apg.APGConfig(total_steps=15, normalize_obs=False, **SMALL)
     state, keys = _window(s, config)
     env_state = state.env_state
-    cycle = jax.vmap(apg.differentiable_cycle, in_axes=(None, None, 0, 0, None, None))
-    for t in range(config.window):
-        ours, record = cycle(state.actor_params, state.obs_stats, keys[t], env_state, s, config)
+
+    @jax.jit
+    def both(env_state, keys_t):
+        ours, record = jax.vmap(apg.differentiable_cycle, in_axes=(None, None, 0, 0, None, None))(
+            state.actor_params, state.obs_stats, keys_t, env_state, s, config
+        )
         obs = jax.vmap(env.observe, in_axes=(0, None))(env_state, s)
         action = apg.actor_action(state.actor_params, obs, state.obs_stats, config)
         B = action_to_bandwidth(action, s.B_max)
         theirs = jax.vmap(env.step_bandwidth, in_axes=(0, 0, 0, None))(
-            jax.vmap(lambda k: jax.random.split(k)[0])(keys[t]), env_state, B, s
+            jax.vmap(lambda k: jax.random.split(k)[0])(keys_t), env_state, B, s
         )[0]
+        return ours, record, theirs
+
+    for t in range(config.window):
+        ours, record, theirs = both(env_state, keys[t])
         done = np.asarray(record["done"])
         want = np.where(done[:, None, None], np.asarray(s.P1), np.asarray(theirs.P))
         np.testing.assert_allclose(np.asarray(ours.P), want, rtol=1e-9, atol=1e-12)
