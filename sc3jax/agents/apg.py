@@ -226,26 +226,47 @@ def window_loss(
     return jnp.mean(records["expected_cost"]), (last, records)
 
 
+def _window_keys(key: Array, config: APGConfig) -> Array:
+    """(window, num_envs) keys of one window's cycles."""
+    return jax.random.split(key, config.batch_size).reshape(config.window, config.num_envs)
+
+
+def _after_window(
+    state: TrainState,
+    grads: Params,
+    env_state: EnvState,
+    records: dict[str, Array],
+    key: Array,
+    config: APGConfig,
+) -> tuple[TrainState, Array, Array]:
+    """The state after a window and one Adam step on `grads` (observation statistics,
+    episode counters, environments, key; `update` unchanged), and per cycle the return and
+    length of each episode that ended there."""
+    updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.actor_params)
+    stats = state.obs_stats
+    if config.normalize_obs:
+        stats = stats.update(jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]),
+                                          records["obs"]))  # fmt: skip
+    ep_ret, ep_len, finished_ret, finished_len = _episode_returns(state, records)
+    state = state.replace(actor_params=optax.apply_updates(state.actor_params, updates),
+                          opt_state=opt_state, obs_stats=stats, env_state=env_state,
+                          episode_return=ep_ret, episode_length=ep_len, key=key)  # fmt: skip
+    return state, finished_ret, finished_len
+
+
 def update_step(
     state: TrainState, scenario: Scenario, config: APGConfig
 ) -> tuple[TrainState, dict[str, Array]]:
     """One gradient step: a window of cycles, back-propagated, one Adam step."""
     key, k_env = jax.random.split(state.key)
-    keys = jax.random.split(k_env, config.batch_size).reshape(config.window, config.num_envs)
     grad_fn = jax.value_and_grad(window_loss, has_aux=True)
     (loss, (env_state, records)), grads = grad_fn(
-        state.actor_params, state.obs_stats, state.env_state, keys, scenario, config
-    )
-    env_state = jax.lax.stop_gradient(env_state)
-    tx = make_optimizer(config)
-    updates, opt_state = tx.update(grads, state.opt_state, state.actor_params)
-    params = optax.apply_updates(state.actor_params, updates)
-    stats = state.obs_stats
-    if config.normalize_obs:
-        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), records["obs"])
-        stats = stats.update(flat)
-
-    ep_ret, ep_len, finished_ret, finished_len = _episode_returns(state, records)
+        state.actor_params, state.obs_stats, state.env_state, _window_keys(k_env, config),
+        scenario, config,
+    )  # fmt: skip
+    state, finished_ret, finished_len = _after_window(state, grads, env_state, records, key,
+                                                      config)  # fmt: skip
+    state = state.replace(update=state.update + 1)
     dtype = loss.dtype
     grad_norm = optax.tree.norm(grads)
     metrics = {
@@ -256,18 +277,8 @@ def update_step(
         "episode_return": masked_mean(finished_ret, records["done"]),
         "episode_length": masked_mean(finished_len.astype(dtype), records["done"]),
         "episodes": jnp.sum(records["done"]),
-        "env_steps": (state.update + 1) * config.batch_size,
+        "env_steps": state.update * config.batch_size,
     }
-    state = TrainState(
-        actor_params=params,
-        opt_state=opt_state,
-        obs_stats=stats,
-        env_state=env_state,
-        episode_return=ep_ret,
-        episode_length=ep_len,
-        key=key,
-        update=state.update + 1,
-    )
     report_every("apg", state.update, metrics, config)
     return state, metrics
 
@@ -287,7 +298,7 @@ def _episode_returns(
 
     carry = (state.episode_return, state.episode_length)
     (ret, length), (finished_ret, finished_len) = jax.lax.scan(
-        step, carry, (jax.lax.stop_gradient(records["cost"]), records["done"])
+        step, carry, (records["cost"], records["done"])
     )
     return ret, length, finished_ret, finished_len
 
@@ -308,7 +319,7 @@ def distill_step(
     bandwidth shares; one Adam step on the mean squared difference between the actor's
     shares (a_k + 1) / Σ(a_i + 1) and the teacher's B_k / Σ B_i."""
     key, k_env, k_teacher = jax.random.split(state.key, 3)
-    keys = jax.random.split(k_env, config.batch_size).reshape(config.window, config.num_envs)
+    keys = _window_keys(k_env, config)
     _, (env_state, records) = window_loss(
         state.actor_params, state.obs_stats, state.env_state, keys, scenario, config
     )
@@ -323,12 +334,7 @@ def distill_step(
         return jnp.mean(jnp.sum((shares - target) ** 2, axis=-1))
 
     value, grads = jax.value_and_grad(loss)(state.actor_params)
-    updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.actor_params)
-    stats = state.obs_stats.update(obs) if config.normalize_obs else state.obs_stats
-    ep_ret, ep_len, _, _ = _episode_returns(state, records)
-    state = state.replace(actor_params=optax.apply_updates(state.actor_params, updates),
-                          opt_state=opt_state, obs_stats=stats, env_state=env_state,
-                          episode_return=ep_ret, episode_length=ep_len, key=key)  # fmt: skip
+    state, _, _ = _after_window(state, grads, env_state, records, key, config)
     return state, {"distill_loss": value, "expected_cost": cost_floor(scenario)
                    + jnp.mean(records["expected_cost"])}  # fmt: skip
 

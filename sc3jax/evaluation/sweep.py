@@ -406,8 +406,9 @@ def _train_and_evaluate(keys, scenarios, eval_key, hyperparameters, learners, ep
 
         metrics = jax.vmap(metrics_of)(states, scenarios)
         per_seed[name] = jax.vmap(summarize)(metrics)
-        pooled[name] = jax.vmap(summarize)(_pool_seeds(metrics, points, seeds))
-        pooled[name]["episode_cost"] = masked_episode_cost(_pool_seeds(metrics, points, seeds))
+        by_episode = _pool_seeds(metrics, points, seeds)
+        pooled[name] = jax.vmap(summarize)(by_episode)
+        pooled[name]["episode_cost"] = masked_episode_cost(by_episode)
         by_point[name] = jax.tree.map(lambda a: a.reshape(points, seeds, *a.shape[1:]), states)
     point_scenarios = jax.tree.map(lambda a: a[::seeds], scenarios)
 
