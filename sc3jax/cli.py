@@ -320,8 +320,8 @@ LEGACY_AGENT = ("--algo", "ppo", "--preset", "tuned")
 def _resumed_args(args: argparse.Namespace) -> argparse.Namespace:
     """`train --resume DIR`: the run's own command line from DIR/run.json (every setting
     comes from there, so any other flag given beside --resume is refused)."""
-    given = [a for a in args.argv if a.startswith("--") and a.split("=")[0] not in
-             ("--resume", "--quiet")]  # fmt: skip
+    given = [a for a in _without_process_flags(args.argv) if a.startswith("--")
+             and a.split("=")[0] not in ("--resume", "--quiet")]  # fmt: skip
     if given:
         raise ValueError(f"--resume: takes every setting from the run; drop {given[0]}")
     path = Path(args.resume) / RUN_FILE
@@ -363,8 +363,12 @@ def _segment_plan(args: argparse.Namespace) -> Any:
 
 
 def _fresh_run_dir(args: argparse.Namespace) -> Path:
-    """--out, checked (`_out_dir`); with --overwrite the earlier run's outputs go first."""
+    """--out, checked (`_out_dir`, by every process before any writes); with --overwrite
+    the earlier run's outputs go first (removed and written by process 0)."""
     out = _out_dir(args.out, args.overwrite)
+    devices.barrier("train --out checked")
+    if not devices.is_primary():
+        return out
     for name in TRAIN_OUTPUTS:
         target = out / name
         if target.is_dir():
@@ -374,7 +378,7 @@ def _fresh_run_dir(args: argparse.Namespace) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     # the agent and preset written out, so that a later change of the defaults cannot
     # change what --resume continues
-    argv = [*args.argv, "--algo", args.algo, "--preset", args.preset]
+    argv = [*_without_process_flags(args.argv), "--algo", args.algo, "--preset", args.preset]
     write_atomic(out / RUN_FILE, json_text({"argv": argv, "versions": versions()}))
     return out
 
@@ -388,6 +392,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from sc3jax.evaluation.trainer import train_in_segments
     from sc3jax.schemes import get_scheme
 
+    _join_processes(args)  # before JAX computes anything
     resume = args.resume is not None
     if resume:
         args = _resumed_args(args)
@@ -409,6 +414,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                             progress=None if args.quiet else print)  # fmt: skip
     states, metrics = run.states, run.metrics
     train_seconds = time.perf_counter() - start
+    if not devices.is_primary():
+        return 0  # process 0 evaluates the agents and writes the results
     resumed = f", resumed after {run.resumed_from} records" if resume else ""
     print(f"trained {args.seeds} {args.algo} agent(s), {config.total_steps} steps each, in "
           f"{train_seconds:.1f} s (compile included{resumed})")  # fmt: skip
@@ -636,6 +643,32 @@ def _add_agent_args(p: argparse.ArgumentParser) -> None:
         group.add_argument(flag, **kwargs)
 
 
+#: The flags of a run as several processes (not saved in run.json: a run may be resumed
+#: with another layout).
+PROCESS_FLAGS = ("--coordinator", "--num-processes", "--process-id")
+
+
+def _add_process_args(p: argparse.ArgumentParser) -> None:
+    dist = p.add_argument_group('several processes (jax.distributed; README "Several hosts")')
+    dist.add_argument("--coordinator", metavar="HOST:PORT",
+                      help="process 0's address, the same in every process")  # fmt: skip
+    dist.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
+    dist.add_argument("--process-id", type=int, metavar="I", help="this process, in [0, N)")
+
+
+def _without_process_flags(argv: list[str]) -> list[str]:
+    """`argv` less the PROCESS_FLAGS and their values."""
+    kept, skip = [], False
+    for token in argv:
+        if skip:
+            skip = False
+        elif token in PROCESS_FLAGS:
+            skip = True
+        elif not token.startswith(tuple(f"{flag}=" for flag in PROCESS_FLAGS)):
+            kept.append(token)
+    return kept
+
+
 def _add_list_arg(p: argparse.ArgumentParser, flag: str, default: list[str], help: str) -> None:
     p.add_argument(flag, nargs="+", default=default, metavar="NAME",
                    help=f"{help}; commas or spaces (default: {' '.join(default)})")  # fmt: skip
@@ -714,6 +747,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--wandb", metavar="PROJECT",
                     help="also log to this Weights & Biases project (files in DIR/wandb; "
                          "WANDB_MODE=offline for no network)")  # fmt: skip
+    _add_process_args(tr)
     _add_agent_args(tr)
     tr.set_defaults(func=cmd_train)
 
@@ -736,11 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--seeds", type=int, default=3,
                     help="drl: agents per grid point (default: %(default)s)")  # fmt: skip
     sw.add_argument("--out", default="runs/sweep", metavar="DIR", help="default: %(default)s")
-    dist = sw.add_argument_group('several processes (jax.distributed; README "Several hosts")')
-    dist.add_argument("--coordinator", metavar="HOST:PORT",
-                      help="process 0's address, the same in every process")  # fmt: skip
-    dist.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
-    dist.add_argument("--process-id", type=int, metavar="I", help="this process, in [0, N)")
+    _add_process_args(sw)
     _add_agent_args(sw)
     sw.set_defaults(func=cmd_sweep)
     return parser

@@ -9,6 +9,7 @@ results come back to every host with `to_host`, and only process 0 writes files.
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -34,8 +35,20 @@ def padded_size(size: int, mesh: Mesh) -> int:
 
 def shard_leading(tree: Any, mesh: Mesh) -> Any:
     """Place every leaf's leading axis across the mesh (its length must divide by
-    `mesh.size`). In several processes every process passes the same values."""
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(AXIS)))
+    `mesh.size`). In several processes every process passes the same values (as host
+    copies: a device array cannot be put on other processes' devices; a typed key as its
+    key data, wrapped again once placed)."""
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def place(leaf: Any) -> Any:
+        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            data = place(jax.random.key_data(leaf))
+            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(leaf))
+        return jax.device_put(np.asarray(leaf), sharding)
+
+    return jax.tree.map(place, tree)
 
 
 def pad_leading(tree: Any, size: int) -> Any:
@@ -83,3 +96,29 @@ def primary_says(flag: bool) -> bool:
     if jax.process_count() == 1:
         return flag
     return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag)))
+
+
+def primary_tree(tree: Any) -> Any:
+    """Process 0's values of a pytree of arrays on every process (each passes a tree of the
+    same shapes; in one process the tree itself)."""
+    if jax.process_count() == 1:
+        return tree
+    return multihost_utils.broadcast_one_to_all(tree)
+
+
+def primary_json(value: Any) -> Any:
+    """Process 0's JSON-able `value` on every process (e.g. a run's history read from
+    process 0's checkpoint): its JSON bytes, length first, broadcast as uint8 arrays."""
+    if jax.process_count() == 1:
+        return value
+    data = np.frombuffer(json.dumps(value).encode(), dtype=np.uint8) if is_primary() else None
+    size = int(primary_tree(np.asarray(0 if data is None else data.size, dtype=np.int64)))
+    padded = np.zeros(size, np.uint8) if data is None else data
+    return json.loads(np.asarray(primary_tree(padded)).tobytes().decode())
+
+
+def barrier(name: str) -> None:
+    """Wait until every process is here (no-op in one process), e.g. before process 0
+    writes into a directory that the others have just checked."""
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices(name)

@@ -1,13 +1,15 @@
 """Beyond one device and one process (sc3jax.devices): train_many and segmented training
-shard their seeds over the devices and match one device; a sweep run as 2 processes
-with jax.distributed (gloo CPU collectives) writes the same CSV as one process with the
-same 2 devices; and the distributed flags are checked before anything starts."""
+shard their seeds over the devices and match one device; a sweep and a training run as 2
+processes with jax.distributed (gloo CPU collectives) write the same files as one process
+with the same 2 devices (the training also when resumed as 2 processes); and the
+distributed flags are checked before anything starts."""
 
 from __future__ import annotations
 
 import json
 import os
 import re
+import shutil
 import socket
 import subprocess
 import sys
@@ -67,8 +69,11 @@ def test_pad_spread_and_first_round_trip_on_the_visible_devices():
          r"--process-id: must be an integer in \[0, 1\]"),
     ],
 )  # fmt: skip
-def test_bad_distributed_flags_are_one_line_and_exit_2(flags, message, tmp_path, capsys):
-    assert main([*SWEEP, "--out", str(tmp_path / "out"), *flags]) == 2
+@pytest.mark.parametrize(
+    "command", [SWEEP, ["train", "--total-steps", "1024"]], ids=["sweep", "train"]
+)
+def test_bad_distributed_flags_are_one_line_and_exit_2(command, flags, message, tmp_path, capsys):
+    assert main([*command, "--out", str(tmp_path / "out"), *flags]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("sc3jax: error: ")
     assert re.search(message, err), err
@@ -143,3 +148,60 @@ def test_a_sweep_as_two_processes_writes_the_csv_of_one_process(tmp_path: Path):
     assert len(expected.splitlines()) == 1 + 12  # header, 6 points x 2 schemes
     chunks = sorted(p.name for p in (tmp_path / "two" / "chunks").iterdir())
     assert chunks == ["chunk_0000.json", "chunk_0001.json"]  # written once, by process 0
+
+
+def _as_two_processes(arguments: list[str]) -> None:
+    """`sc3jax ARGUMENTS` as 2 processes of one device each (process 1 started first)."""
+    flags = ["--coordinator", f"localhost:{_free_port()}", "--num-processes", "2"]
+    command = [sys.executable, "-m", "sc3jax", *arguments, *flags]
+    workers = [subprocess.Popen([*command, "--process-id", str(i)], env=_env(1),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+               for i in (1, 0)]  # fmt: skip
+    for worker in workers:
+        _, err = worker.communicate(timeout=600)
+        assert worker.returncode == 0, err[-2000:]
+
+
+def _evaluation(run: Path) -> dict:
+    """evaluation.json less what differs between runs (the clock, where it resumed)."""
+    payload = json.loads((run / "evaluation.json").read_text())
+    for name in ("train_seconds", "resumed_from"):
+        payload["config"].pop(name)
+    return payload
+
+
+@pytest.mark.slow  # four interpreters, each compiling APG and the evaluation
+def test_train_as_two_processes_and_resumed_so_equals_one_process(tmp_path: Path):
+    train = ["train", "--total-steps", "4096", "--num-envs", "16", "--window", "8",
+             "--seeds", "3", "--episodes", "16", "--eval-episodes", "8",
+             "--checkpoint-every", "16", "--baselines", "equal", "--quiet"]  # fmt: skip
+    one = subprocess.run([sys.executable, "-m", "sc3jax", *train, "--out", str(tmp_path / "one")],
+                         env=_env(2), capture_output=True, text=True)  # fmt: skip
+    assert one.returncode == 0, one.stderr[-2000:]
+    two = tmp_path / "two"
+    _as_two_processes([*train, "--out", str(two)])
+    expected = (tmp_path / "one" / "metrics.csv").read_text()
+    assert (two / "metrics.csv").read_text() == expected
+    assert _evaluation(two) == _evaluation(tmp_path / "one")
+    assert json.loads((two / "run.json").read_text())["argv"][-4:] == [
+        "--algo",
+        "apg",
+        "--preset",
+        "default",
+    ]  # no process flags: resumable in any layout
+    assert sorted(p.name for p in (two / "checkpoints").iterdir()) == ["16", "32"]
+    # lose the last segment and the results, then resume as 2 processes from segment 1
+    for name in ("checkpoints/32", "metrics.csv", "evaluation.json"):
+        shutil.rmtree(two / name) if (two / name).is_dir() else (two / name).unlink()
+    _as_two_processes(["train", "--resume", str(two), "--quiet"])
+    assert (two / "metrics.csv").read_text() == expected
+    assert _evaluation(two) == _evaluation(tmp_path / "one")
+    assert json.loads((two / "evaluation.json").read_text())["config"]["resumed_from"] == 16
+
+
+def test_run_files_keep_no_process_flags():
+    from sc3jax.cli import _without_process_flags
+
+    argv = ["--seeds", "2", "--coordinator", "h:1", "--process-id=1", "--num-processes", "2",
+            "--quiet"]  # fmt: skip
+    assert _without_process_flags(argv) == ["--seeds", "2", "--quiet"]

@@ -19,6 +19,11 @@ the host:
 `resume=True` restores the latest saved segment and goes on: the segments are the same
 programs on the same restored state, so a run killed and resumed ends bit-identical to
 one that was not (tested by killing `sc3jax train` with SIGKILL).
+
+The seeds are sharded over every visible device (`sc3jax.devices`), also over several
+processes after `jax.distributed.initialize`: every process runs each segment's program
+on its slice, and process 0 alone evaluates, logs and writes (its checkpoint manager the
+only one); what it restores or finds is broadcast, so every process returns the same run.
 """
 
 from __future__ import annotations
@@ -79,10 +84,11 @@ class SegmentPlan:
 
 @dataclasses.dataclass
 class SegmentedRun:
-    """What `train_in_segments` returns: the final seed-batched train states, the
-    per-record metrics (each (seeds, records)), the evaluation curve (one dict per
-    segment: records, env_steps, eval_cost (mean over seeds), eval_cost_seeds) and the
-    best segment's record count (None without evaluation)."""
+    """What `train_in_segments` returns (the same on every process): the final
+    seed-batched train states (host copies), the per-record metrics (each (seeds,
+    records)), the evaluation curve (one dict per segment: records, env_steps, eval_cost
+    (mean over seeds), eval_cost_seeds) and the best segment's record count (None without
+    evaluation)."""
 
     states: Any
     metrics: dict[str, np.ndarray]
@@ -92,9 +98,12 @@ class SegmentedRun:
 
 
 def _manager(run_dir: Path, plan: SegmentPlan) -> Any:
+    """Process 0's checkpoint manager (the only one: the states it saves are host copies)."""
     import orbax.checkpoint as ocp
 
-    options = ocp.CheckpointManagerOptions(max_to_keep=plan.max_to_keep, create=True)
+    only_primary = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
+    options = ocp.CheckpointManagerOptions(max_to_keep=plan.max_to_keep, create=True,
+                                           multiprocessing_options=only_primary)  # fmt: skip
     return ocp.CheckpointManager((run_dir / CHECKPOINTS).absolute(), options=options)
 
 
@@ -142,44 +151,56 @@ def train_in_segments(
     init = jax.jit(jax.vmap(lambda k, s: spec.init_state(k, s, config)))
     segment = compiled_segment(spec.make_step, config, length, True,
                                options_key(compiler_options))  # fmt: skip
-    manager = _manager(run_dir, plan)
+    primary = devices.is_primary()
+    manager = _manager(run_dir, plan) if primary else None
     state = init(devices.spread(keys, mesh), scenarios)
     history: dict[str, Any] = {"records": 0, "metrics": {}, "curve": [], "best": None}
-    start = manager.latest_step() if resume else None
+    start = devices.primary_json(manager.latest_step() if primary and resume else None)
     if start is not None:
-        target = checkpoint.with_raw_key(devices.first(state, seeds))
-        items = ocp.args.Composite(state=ocp.args.StandardRestore(target),
-                                   history=ocp.args.JsonRestore())  # fmt: skip
-        restored = manager.restore(start, args=items)
-        state = devices.spread(checkpoint.with_typed_key(restored.state), mesh)
-        history = dict(restored.history)
+        template = _host_seeds(state, seeds)
+        if primary:
+            items = ocp.args.Composite(state=ocp.args.StandardRestore(template),
+                                       history=ocp.args.JsonRestore())  # fmt: skip
+            restored = manager.restore(start, args=items)
+            template, history = restored.state, dict(restored.history)
+        restored_state = devices.primary_tree(jax.tree.map(np.asarray, template))
+        state = devices.spread(checkpoint.with_typed_key(restored_state), mesh)
+        history = devices.primary_json(history)
     resumed_from = history["records"]
-    writers = _writers(run_dir, plan, config)
+    writers = _writers(run_dir, plan, config) if primary else []
     clock, clock_records = time.perf_counter(), history["records"]
     while history["records"] < total:
         active = min(length, total - history["records"])
         state, metrics = segment(state, scenarios, np.int32(active))
         new = {k: np.asarray(v)[:seeds, :active] for k, v in devices.to_host(metrics).items()}
         _append(history, new, active)
-        seeds_state = devices.first(state, seeds)
+        seeds_state = _host_seeds(state, seeds)
         if plan.eval_episodes:
             _evaluate_segment(run_dir, history, seeds_state, scenario, config, plan)
-        _log(writers, history, new)
-        items = ocp.args.Composite(
-            state=ocp.args.StandardSave(checkpoint.with_raw_key(seeds_state)),
-            history=ocp.args.JsonSave(history),
-        )
-        manager.save(history["records"], args=items)
-        manager.wait_until_finished()
-        if progress is not None:
+        if primary:
+            _log(writers, history, new)
+            items = ocp.args.Composite(state=ocp.args.StandardSave(seeds_state),
+                                       history=ocp.args.JsonSave(history))  # fmt: skip
+            manager.save(history["records"], args=items)
+            manager.wait_until_finished()
+        if progress is not None and primary:
             rate = (history["records"] - clock_records) / max(time.perf_counter() - clock, 1e-9)
             progress(_progress_line(history, total, rate, config))
-    manager.close()
+    if primary:
+        manager.close()
     for writer in writers:
         writer.close()
     metrics = {k: np.asarray(v) for k, v in history["metrics"].items()}
     best = history["best"]["records"] if history["best"] else None
-    return SegmentedRun(devices.first(state, seeds), metrics, history["curve"], best, resumed_from)
+    final = checkpoint.with_typed_key(_host_seeds(state, seeds))  # the same on every process
+    return SegmentedRun(final, metrics, history["curve"], best, resumed_from)
+
+
+def _host_seeds(state: Any, seeds: int) -> Any:
+    """NumPy copies of the real seeds' states (padding dropped, keys as raw key data) on
+    every process: what is saved, evaluated and restored into."""
+    host = devices.to_host(checkpoint.with_raw_key(state))
+    return jax.tree.map(lambda leaf: np.asarray(leaf)[:seeds], host)
 
 
 def _append(history: dict[str, Any], new: dict[str, np.ndarray], active: int) -> None:
@@ -196,10 +217,15 @@ def _evaluate_segment(
     run_dir: Path, history: dict[str, Any], state: Any, scenario: Scenario, config: Any,
     plan: SegmentPlan,
 ) -> None:  # fmt: skip
-    """Evaluate every seed's current policy on the run's fixed draws; keep the best."""
-    key = jax.random.PRNGKey(plan.eval_seed)
-    costs = [evaluate(scenario, agent, key, episodes=plan.eval_episodes).cost_mean
-             for agent in seed_schemes(state, config)]  # fmt: skip
+    """Evaluate every seed's current policy (host copies, `_host_seeds`) on the run's
+    fixed draws and keep the best: by process 0, its costs broadcast to the others."""
+    costs = None
+    if devices.is_primary():
+        key = jax.random.PRNGKey(plan.eval_seed)
+        agents = seed_schemes(checkpoint.with_typed_key(state), config)
+        costs = [evaluate(scenario, agent, key, episodes=plan.eval_episodes).cost_mean
+                 for agent in agents]  # fmt: skip
+    costs = devices.primary_json(costs)
     mean = float(np.mean(costs))
     steps = int(np.max([row[-1] for row in history["metrics"]["env_steps"]]))
     history["curve"].append({"records": history["records"], "env_steps": steps,
@@ -207,7 +233,8 @@ def _evaluate_segment(
     best = history["best"]
     if math.isfinite(mean) and (best is None or mean < best["eval_cost"]):
         history["best"] = {"records": history["records"], "eval_cost": mean}
-        _save_best(run_dir, state, config, scenario)
+        if devices.is_primary():
+            _save_best(run_dir, checkpoint.with_typed_key(state), config, scenario)
 
 
 def _save_best(run_dir: Path, state: Any, config: Any, scenario: Scenario) -> None:
