@@ -1,9 +1,13 @@
 """Checks shared by the SAC and TD3 tests (one body, two agents)."""
 
+import dataclasses
+
+import chex
 import jax
 import numpy as np
 
 from sc3jax import agents
+from sc3jax.agents import core
 from sc3jax.evaluation import evaluate
 from sc3jax.loop import wrappers
 
@@ -46,3 +50,29 @@ def check_vmap_equals_separate_runs(scenario, config):
     assert np.all(np.isfinite(np.asarray(metrics["cost"])))
     assert np.all(np.isfinite(np.asarray(metrics["critic_loss"])))
     assert int(states.buffer.size[0]) == config.capacity == 120
+
+
+def check_traced_hyperparameters_equal_single_runs(scenario, config, values):
+    """`train_many` over 2 seeds with traced `values` ({field: 2 values}): one compiled
+    program (also for a second grid of other values), each agent equal to its single run
+    with those values in the config, and the two agents differ."""
+    keys = jax.random.split(jax.random.key(7), 2)
+    fast = agents.FAST_COMPILE
+    states, metrics = agents.train_many(keys, scenario, config, fast, values)
+    spec = agents.spec_of(config)
+    defaults = {f.name: f.default for f in dataclasses.fields(config) if f.name in values}
+    base = dataclasses.replace(config, **defaults)
+    program = core.compiled_train(spec.make_train, base, True, core.options_key(fast),
+                                  tuple(sorted(values)))  # fmt: skip
+    assert program._cache_size() == 1
+    agents.train_many(keys, scenario, config, fast, {k: v[::-1] for k, v in values.items()})
+    assert program._cache_size() == 1  # other values, the same program
+    for i in range(2):
+        single = dataclasses.replace(config, **{k: float(v[i]) for k, v in values.items()})
+        state, single_metrics = agents.train(keys[i], scenario, single, fast)
+        for k in single_metrics:
+            np.testing.assert_allclose(np.asarray(metrics[k][i]), np.asarray(single_metrics[k]),
+                                       rtol=2e-4, atol=2e-5, err_msg=f"{k} {i}")  # fmt: skip
+        chex.assert_trees_all_close(agents.select_agent(states, i).learner.actor_params,
+                                    state.learner.actor_params, rtol=2e-4, atol=2e-5)  # fmt: skip
+    assert not np.allclose(metrics["critic_loss"][0], metrics["critic_loss"][1])

@@ -69,6 +69,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: The float settings of both off-policy agents that `train_many` may trace (used only in
+#: arithmetic: Adam's step size, Polyak's rate, the discount, the reward scale).
+TRACEABLE = ("learning_rate", "tau", "gamma", "reward_scale")
+
+
 @dataclasses.dataclass(frozen=True)
 class OffPolicyConfig:
     """Fields shared by SAC and TD3 (SB3 defaults; model §6)."""
@@ -404,10 +409,14 @@ def make_step(
 
 
 def register_algorithm(
-    algorithm: Algorithm, config_type: type, presets: dict[str, dict[str, Any]]
+    algorithm: Algorithm,
+    config_type: type,
+    presets: dict[str, dict[str, Any]],
+    traceable: tuple[str, ...] = TRACEABLE,
 ) -> AgentSpec:
     """Register an off-policy algorithm as an agent: its trainer and train-state template
-    are this module's, its deterministic actor the algorithm's."""
+    are this module's, its deterministic actor the algorithm's; `traceable` its float
+    settings that `train_many` may trace."""
     init = functools.partial(init_state, algorithm=algorithm)
     step = functools.partial(make_step, algorithm=algorithm)
     return register_agent(
@@ -422,5 +431,6 @@ def register_algorithm(
             policy_params=lambda state: state.learner.actor_params,
             policy_action=algorithm.policy_action,
             default_preset="tuned",
+            traceable=traceable,
         )
     )

@@ -183,7 +183,10 @@ TD3 = Algorithm(
 )
 
 
-AGENT = offpolicy.register_algorithm(TD3, TD3Config, PRESETS)
+#: The shared traceable settings and TD3's noise scales (arithmetic only).
+TRACEABLE = (*offpolicy.TRACEABLE, "target_policy_noise", "target_noise_clip",
+             "exploration_noise")  # fmt: skip
+AGENT = offpolicy.register_algorithm(TD3, TD3Config, PRESETS, TRACEABLE)
 #: Pure ``train(key, scenario)`` of a config, and a fresh train state (`agents.offpolicy`).
 make_train = AGENT.make_train
 init_state = AGENT.init_state
