@@ -5,6 +5,7 @@ training is tested in tests/test_sac.py and tests/test_td3.py."""
 import dataclasses
 
 import jax
+import offpolicy_checks
 import pytest
 
 from sc3jax import agents
@@ -104,3 +105,33 @@ def test_train_states_have_no_none_fields(small_scenario):
     td3_fields = {f.name for f in dataclasses.fields(td3.TD3Learner)}
     assert {"log_alpha", "alpha_opt"} <= sac_fields - td3_fields
     assert {"target_actor_params"} <= td3_fields - sac_fields
+
+
+#: Two values of every traceable setting of each agent (short runs, training from step 20).
+TRACED = {
+    "sac": (agents.SACConfig(total_steps=120, log_every=40, learning_starts=20, batch_size=32),
+            {"learning_rate": [3e-4, 1e-3], "tau": [0.005, 0.05], "gamma": [0.99, 0.9],
+             "reward_scale": [1.0, 0.5]}),
+    "td3": (agents.TD3Config(total_steps=120, log_every=40, learning_starts=20, batch_size=32),
+            {"learning_rate": [1e-3, 3e-3], "tau": [0.005, 0.05], "gamma": [0.99, 0.9],
+             "reward_scale": [1.0, 0.5], "exploration_noise": [0.1, 0.3],
+             "target_policy_noise": [0.2, 0.1], "target_noise_clip": [0.5, 0.3]}),
+}  # fmt: skip
+
+
+@pytest.mark.slow  # compiles the batched trainer with traced settings, then two single runs
+@pytest.mark.parametrize("name", sorted(TRACED))
+def test_traced_hyperparameters_compile_once_and_equal_single_runs(name, small_scenario):
+    config, values = TRACED[name]
+    assert set(values) == set(agents.get_agent(name).traceable)  # every one of them
+    offpolicy_checks.check_traced_hyperparameters_equal_single_runs(small_scenario, config, values)
+
+
+@pytest.mark.parametrize("name", sorted(TRACED))
+def test_only_arithmetic_settings_are_traceable(name, small_scenario):
+    spec = agents.get_agent(name)
+    floats = {f.name for f in dataclasses.fields(spec.config_type) if f.type in ("float", float)}
+    assert set(spec.traceable) <= floats and "learning_rate" in spec.traceable
+    with pytest.raises(ValueError, match="batch_size.*not a traceable setting"):
+        agents.train_many(jax.random.split(jax.random.key(0), 2), small_scenario,
+                          TRACED[name][0], hyperparameters={"batch_size": [32, 64]})  # fmt: skip

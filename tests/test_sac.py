@@ -1,8 +1,6 @@
 """SAC (sc3jax.agents.sac, model §6): learning on a tiny budget, the deterministic actor as
 a scheme, vmap = separate runs."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -61,23 +59,3 @@ def test_learns_better_than_random(small_scenario):
 @pytest.mark.slow  # ~30 s: two programs to compile (batched and unbatched)
 def test_vmap_equals_separate_runs(small_scenario):
     offpolicy_checks.check_vmap_equals_separate_runs(small_scenario, SHORT)
-
-
-@pytest.mark.slow  # compiles the batched trainer with traced settings, then two single runs
-def test_traced_hyperparameters_compile_once_and_equal_single_runs(small_scenario):
-    values = {
-        "learning_rate": [3e-4, 1e-3],
-        "tau": [0.005, 0.05],
-        "gamma": [0.99, 0.9],
-        "reward_scale": [1.0, 0.5],
-    }
-    offpolicy_checks.check_traced_hyperparameters_equal_single_runs(small_scenario, SHORT, values)
-
-
-def test_only_arithmetic_settings_are_traceable(small_scenario):
-    spec = agents.get_agent("sac")
-    floats = {f.name for f in dataclasses.fields(spec.config_type) if f.type in ("float", float)}
-    assert set(spec.traceable) <= floats and "learning_rate" in spec.traceable
-    with pytest.raises(ValueError, match="batch_size.*not a traceable setting"):
-        agents.train_many(jax.random.split(jax.random.key(0), 2), small_scenario, SHORT,
-                          hyperparameters={"batch_size": [32, 64]})  # fmt: skip
