@@ -2,7 +2,7 @@
 
     python -m experiments.best_learned [--quick] [--out DIR] [--seed 0]
         [--groups paper T2ms p-1dBW k10] [--seeds 3] [--episodes 1000]
-        [--k10-episodes 300] [--steps 400000] [--distill-steps 0]
+        [--k10-episodes 300] [--steps 400000] [--distill-steps 0] [--no-bound]
 
 For every point of the groups below, `--seeds` APG agents (`agents.APGConfig`, the
 defaults, `--steps` env steps; training seeds `--seed` + i) are trained in one vmapped
@@ -11,7 +11,9 @@ non-causal bound) are evaluated on the same `--episodes` episodes (evaluation ke
 `--seed` + 1, never a training key). Reported per point and seed: the paired difference
 seed − greedy and seed − mpc (mean, 95% CI, verdict), and every scheme's gap to prescient.
 With `--distill-steps N`, also "apgd": each seed distilled from mpc (`apg.distill`, N
-DAgger steps) then fine-tuned with the analytic gradient for the same `--steps`.
+DAgger steps) then fine-tuned with the analytic gradient for the same `--steps`
+(`APGConfig(distill_steps=N)`, what `sc3jax train --distill-steps N` trains).
+`--no-bound` leaves prescient out (its gap columns are then empty).
 
 Groups (model §5): "paper" B_max ∈ {20, 30, 40, 50, 60, 80, 100} kHz on the paper
 default ("paper100": its 100 kHz point alone); "T2ms" T = 2 ms and "p-1dBW" p = −1 dBW,
@@ -23,6 +25,7 @@ Writes best_learned.{csv,json} to DIR (runs/best_learned).
 from __future__ import annotations
 
 import csv
+import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
@@ -49,6 +52,11 @@ BOUND = "prescient"
 def _parse(argv: Sequence[str] | None):
     def add(p):
         p.add_argument("--groups", nargs="+", default=list(GROUPS), choices=list(GROUPS))
+        p.add_argument(
+            "--no-bound",
+            action="store_true",
+            help="leave prescient out (no gaps; it dominates the time at K = 10)",
+        )
         for name in FULL:
             p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
 
@@ -92,7 +100,9 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
     learned = [("apg", states)]
     if args.distill_steps:
         with setup.Timer() as distill_timer:
-            learned.append(("apgd", _distilled(all_keys, stacked, config, args.distill_steps)))
+            distilled = dataclasses.replace(config, distill_steps=args.distill_steps)
+            learned.append(("apgd", jax.block_until_ready(
+                agents.train_many(all_keys, stacked, distilled)[0])))  # fmt: skip
         print(
             f"[{name}] distilled mpc ({args.distill_steps} steps) and fine-tuned "
             f"{len(points)} x {seeds} agents in {distill_timer.seconds:.0f} s",
@@ -101,13 +111,14 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
     eval_key = jax.random.key(args.seed + 1)
     rows = []
     for i, (point, scenario) in enumerate(zip(points, scenarios, strict=True)):
+        evaluated = REFERENCES if args.no_bound else (*REFERENCES, BOUND)
         with setup.Timer() as t:
-            refs = {r: evaluate(scenario, r, eval_key, episodes) for r in (*REFERENCES, BOUND)}
-        bound = refs[BOUND].cost_mean
-        for r in (*REFERENCES, BOUND):
+            refs = {r: evaluate(scenario, r, eval_key, episodes) for r in evaluated}
+        bound = None if args.no_bound else refs[BOUND].cost_mean
+        for r in evaluated:
             rows.append({"group": name, **point, "scheme": r, "cost_mean": refs[r].cost_mean,
                          "cost_ci95": refs[r].cost_ci95, "diverged": refs[r].diverged,
-                         "gap_to_prescient": refs[r].cost_mean - bound,
+                         "gap_to_prescient": _gap(refs[r].cost_mean, bound),
                          "episodes": episodes})  # fmt: skip
         for label, trained in learned:
             for j in range(seeds):
@@ -117,7 +128,7 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
                 row = {"group": name, **point, "scheme": f"{label}_seed{j}",
                        "cost_mean": result.cost_mean, "cost_ci95": result.cost_ci95,
                        "diverged": result.diverged, "episodes": episodes,
-                       "gap_to_prescient": result.cost_mean - bound}  # fmt: skip
+                       "gap_to_prescient": _gap(result.cost_mean, bound)}  # fmt: skip
                 for r in REFERENCES:
                     d = paired_difference(result, refs[r])
                     row[f"vs_{r}_mean"], row[f"vs_{r}_ci95"] = d.diff_mean, d.diff_ci95
@@ -125,7 +136,7 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
                 rows.append(row)
             verdicts = [(row["vs_greedy"], row["vs_mpc"]) for row in rows[-seeds:]]
             print(f"[{name}] {point}: greedy {refs['greedy'].cost_mean:.4g}, mpc "
-                  f"{refs['mpc'].cost_mean:.4g}, prescient {bound:.4g}, {label} seeds "
+                  f"{refs['mpc'].cost_mean:.4g}, prescient {bound}, {label} seeds "
                   f"{[round(r['cost_mean'], 4) for r in rows[-seeds:]]} vs (greedy, mpc) "
                   f"{verdicts} ({t.seconds:.0f} s references)", flush=True)  # fmt: skip
     budget[name] = {"points": len(points), "episodes": episodes,
@@ -133,18 +144,9 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
     return rows
 
 
-def _distilled(keys, scenarios, config, steps: int):
-    """`apg.distill` from mpc for `steps` DAgger steps, then `apg.fine_tune` (the same
-    budget as APG from scratch), vmapped over the agents (keys, stacked scenarios)."""
-    import jax
-
-    from sc3jax.agents import apg
-
-    def one(key, scenario):
-        state, _ = apg.distill(key, scenario, config, teacher="mpc", updates=steps)
-        return apg.fine_tune(state, scenario, config)[0]
-
-    return jax.block_until_ready(jax.vmap(one)(keys, scenarios))
+def _gap(cost: float, bound: float | None) -> float | None:
+    """A scheme's gap to the bound (None, an empty CSV field, without the bound)."""
+    return None if bound is None else cost - bound
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:

@@ -2,6 +2,9 @@
 against finite differences in float64, its covariance recursion against the
 environment's, that it learns, that seed batches equal single runs, and its export."""
 
+import dataclasses
+
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -103,6 +106,11 @@ def test_config_is_checked():
         apg.APGConfig(total_steps=10, num_envs=4, window=4)
     with pytest.raises(ValueError, match=r"APGConfig.learning_rate"):
         apg.APGConfig(learning_rate=float("nan"))
+    with pytest.raises(ValueError, match=r"APGConfig.distill_steps: must be an int >= 0"):
+        apg.APGConfig(distill_steps=-1)
+    for teacher in ("prescient", "nope", 3):  # a bound plans whole episodes: no teacher
+        with pytest.raises(ValueError, match=r"APGConfig.teacher: must be a causal"):
+            apg.APGConfig(teacher=teacher)
 
 
 @pytest.mark.slow  # compiles a trainer of its own
@@ -199,3 +207,31 @@ def test_distilled_actor_reproduces_the_teacher_on_held_out_states():
     assert int(tuned.update) == config.num_updates
     with pytest.raises(ValueError, match="teacher: must be a causal scheme"):
         apg.distill(jax.random.key(0), s, config, teacher="prescient", updates=1)
+
+
+@pytest.mark.slow  # compiles the distillation (greedy teacher), the trainer and its segments
+def test_a_distilling_config_trains_as_distill_then_fine_tune(tmp_path):
+    """`APGConfig(distill_steps=N)`: `train` = `distill` (N DAgger steps) then `fine_tune`,
+    its env steps counted from the distillation's, and `sc3jax train`'s segmented trainer
+    starts from the same distilled actor (a resumed run restores it, never re-distils)."""
+    from sc3jax.evaluation import trainer
+
+    s = paper_scenario(B_max=50e3, horizon=20)
+    config = apg.APGConfig(total_steps=4 * 64, num_envs=8, window=8, distill_steps=3,
+                           teacher="greedy")  # fmt: skip
+    key = jax.random.key(4)
+    state, metrics = agents.train(key, s, config)
+    distilled, _ = apg.distill(key, s, config, "greedy", 3)
+    tuned, tuned_metrics = apg.fine_tune(distilled, s, config)
+    chex.assert_trees_all_close(state.actor_params, tuned.actor_params, rtol=1e-6)
+    np.testing.assert_array_equal(metrics["env_steps"], (np.arange(4) + 4) * 64)
+    np.testing.assert_allclose(metrics["cost"], tuned_metrics["cost"], rtol=1e-6)
+    fresh, _ = agents.train(key, s, dataclasses.replace(config, distill_steps=0))
+    assert not np.allclose(fresh.actor_params["params"]["head"]["out"]["kernel"],
+                           state.actor_params["params"]["head"]["out"]["kernel"])  # fmt: skip
+    plan = trainer.SegmentPlan(checkpoint_every=2, eval_episodes=0, tensorboard=False)
+    run = trainer.train_in_segments(tmp_path, key[None], s, config, plan)
+    np.testing.assert_allclose(run.metrics["cost"][0], metrics["cost"], rtol=1e-5)
+    again = trainer.train_in_segments(tmp_path, key[None], s, config, plan, resume=True)
+    assert again.resumed_from == 4
+    chex.assert_trees_all_close(again.states.actor_params, run.states.actor_params, rtol=0)

@@ -74,7 +74,7 @@ from sc3jax.loop.reward import cost_floor
 from sc3jax.loop.scenario import Scenario
 from sc3jax.loop.wrappers import action_to_bandwidth, with_auto_reset
 from sc3jax.schemes import planning
-from sc3jax.schemes.registry import BoundScheme, Scheme, get_scheme
+from sc3jax.schemes.registry import BoundScheme, Scheme, get_scheme, scheme_names
 
 Array = jax.Array
 Params = Any
@@ -102,11 +102,18 @@ class APGConfig:
     normalize_obs: bool = True
     obs_clip: float = 10.0
     progress_every: int = 0  # host progress line every N gradient steps (0: silent)
+    # DAgger steps from the causal scheme `teacher` before the analytic gradient (0: none;
+    # their env steps come on top of total_steps): learn the planner, then fine-tune
+    distill_steps: int = 0
+    teacher: str = "mpc"
 
     def __post_init__(self) -> None:
         check = ConfigChecker(self)
         check.ints(("total_steps", "num_envs", "window", "hidden"), 1)
-        check.ints(("progress_every",), 0)
+        check.ints(("progress_every", "distill_steps"), 0)
+        causal = ", ".join(_causal_names())
+        check.require(_is_causal_scheme(self.teacher), "teacher",
+                      f"must be a causal registered scheme ({causal})")  # fmt: skip
         check.bools(("normalize_obs",))
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
         check.require(
@@ -277,7 +284,8 @@ def update_step(
         "episode_return": masked_mean(finished_ret, records["done"]),
         "episode_length": masked_mean(finished_len.astype(dtype), records["done"]),
         "episodes": jnp.sum(records["done"]),
-        "env_steps": state.update * config.batch_size,
+        # the distillation's windows (`start_state`) are env steps too
+        "env_steps": (state.update + config.distill_steps) * config.batch_size,
     }
     report_every("apg", state.update, metrics, config)
     return state, metrics
@@ -339,29 +347,48 @@ def distill_step(
                    + jnp.mean(records["expected_cost"])}  # fmt: skip
 
 
+def _causal_names() -> list[str]:
+    return [name for name in scheme_names() if _is_causal_scheme(name)]
+
+
+def _is_causal_scheme(name: Any) -> bool:
+    """A registered scheme that allocates from the past alone (not a bound that plans
+    whole episodes): what a DAgger teacher must be."""
+    return name in scheme_names() and not isinstance(get_scheme(name), BoundScheme)
+
+
 @functools.partial(jax.jit, static_argnames=("config", "teacher", "updates"))
 def distill(
     key: Array, scenario: Scenario, config: APGConfig, teacher: str = "mpc", updates: int = 50
 ) -> tuple[TrainState, dict[str, Array]]:
     """Learn the planner, deploy the network (DAgger): a fresh actor, then `updates`
     `distill_step`s with the registered scheme `teacher` as the label of every state the
-    actor visits. Continue with `fine_tune` (the analytic gradient from there).
+    actor visits. Continue with `fine_tune` (the analytic gradient from there); a config
+    with `distill_steps` does both in `train` (`start_state`).
 
     Returns:
       (train state, metrics (updates,): distill_loss, expected_cost of the rollouts).
     """
-    scheme = get_scheme(teacher)
-    if isinstance(scheme, BoundScheme):  # a non-causal bound plans whole episodes
+    if not _is_causal_scheme(teacher):
         raise ValueError(f"teacher: must be a causal scheme (e.g. mpc, greedy), got {teacher!r}")
-    step = lambda s, _: distill_step(s, scenario, config, scheme)  # noqa: E731
+    step = lambda s, _: distill_step(s, scenario, config, get_scheme(teacher))  # noqa: E731
     return jax.lax.scan(step, init_state(key, scenario, config), None, length=updates)
+
+
+def start_state(key: Array, scenario: Scenario, config: APGConfig) -> TrainState:
+    """The state training starts from: a fresh one, or with `config.distill_steps` the
+    actor distilled from `config.teacher` (DAgger)."""
+    if not config.distill_steps:
+        return init_state(key, scenario, config)
+    return distill(key, scenario, config, config.teacher, config.distill_steps)[0]
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
 def fine_tune(
     state: TrainState, scenario: Scenario, config: APGConfig
 ) -> tuple[TrainState, dict[str, Array]]:
-    """`config.num_updates` APG gradient steps from `state` (e.g. a `distill`ed actor)."""
+    """`config.num_updates` APG gradient steps from `state` (e.g. a `distill`ed actor; its
+    env steps are counted in the metrics where `config.distill_steps` says how many)."""
     return scan_records(make_step(config), state, scenario, config.num_updates)
 
 
@@ -383,7 +410,7 @@ def policy_action(
 #: of the window, the loss plus the floor), cost (mean sampled c_t), grad_norm (before
 #: clipping), skipped (1 where the gradient was not finite), episode_return,
 #: episode_length, episodes and env_steps.
-make_train = scanned_train(init_state, make_step, lambda config: config.num_updates)
+make_train = scanned_train(start_state, make_step, lambda config: config.num_updates)
 
 AGENT = register_agent(
     AgentSpec(
@@ -392,6 +419,7 @@ AGENT = register_agent(
         presets=PRESETS,
         make_train=make_train,
         init_state=init_state,
+        start_state=start_state,
         make_step=make_step,
         num_records=lambda config: config.num_updates,
         policy_params=policy_params,

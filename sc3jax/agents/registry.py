@@ -41,6 +41,8 @@ class AgentSpec:
       make_train: config -> pure ``train(key, scenario) -> (state, metrics)``
         (`core.scanned_train` of the three below, for every agent).
       init_state: (key, scenario, config) -> a fresh train state (checkpoint templates).
+      start_state: (key, scenario, config) -> the state training starts from, where it is
+        not `init_state`'s (APG's actor distilled from a planner); jittable.
       make_step: config -> pure ``step(state, scenario) -> (state, metrics)``, one
         metrics record (a PPO update, an off-policy logging cycle).
       num_records: config -> the records of a whole run.
@@ -65,6 +67,11 @@ class AgentSpec:
     action_type: Callable[[Any], str] = lambda config: "allocation"  # noqa: E731
     traceable: tuple[str, ...] = ()
     default_preset: str = ""
+    start_state: Callable[[Array, Scenario, Any], Any] | None = None
+
+    def first_state(self, key: Array, scenario: Scenario, config: Any) -> Any:
+        """`start_state`, or `init_state` for agents without one."""
+        return (self.start_state or self.init_state)(key, scenario, config)
 
 
 AGENTS: dict[str, AgentSpec] = {}

@@ -148,14 +148,16 @@ def train_in_segments(
     # the seeds sharded over every visible device (padded copies dropped before saving)
     mesh = devices.batch_mesh()
     scenarios = devices.spread(broadcast_scenarios(scenario, seeds), mesh)
-    init = jax.jit(jax.vmap(lambda k, s: spec.init_state(k, s, config)))
     segment = compiled_segment(spec.make_step, config, length, True,
                                options_key(compiler_options))  # fmt: skip
     primary = devices.is_primary()
     manager = _manager(run_dir, plan) if primary else None
+    start = devices.primary_json(manager.latest_step() if primary and resume else None)
+    # a fresh run starts where `train` does; a resumed one restores into a template
+    first = spec.first_state if start is None else spec.init_state
+    init = jax.jit(jax.vmap(lambda k, s: first(k, s, config)))
     state = init(devices.spread(keys, mesh), scenarios)
     history: dict[str, Any] = {"records": 0, "metrics": {}, "curve": [], "best": None}
-    start = devices.primary_json(manager.latest_step() if primary and resume else None)
     if start is not None:
         template = _host_seeds(state, seeds)
         if primary:
