@@ -274,11 +274,13 @@ def test_sweep_reads_a_bounds_starts_from_its_episodes(tmp_path):
     rows = run_sweep(grid, names, tmp_path, episodes=6, chunk_size=2, progress=False)
     assert _evaluate_jit._cache_size() == before + 2  # greedy is not evaluated on its own
     assert [r["scheme"] for r in rows] == [n for n in names for _ in range(2)]
-    key = jax.random.PRNGKey(0)
-    for i, scenario in enumerate(grid.scenario(p) for p in grid.points()):
-        alone = evaluate(scenario, "greedy", key, episodes=6)
-        row = [r for r in rows if r["scheme"] == "greedy"][i]
-        np.testing.assert_allclose(row["cost_mean"], alone.cost_mean, rtol=1e-5)
+    # greedy swept alone: the same batching of the same points, so the same numbers (an
+    # unbatched `evaluate` differs at float32 rounding, and greedy's shares, the argmin of
+    # a flat objective, move by ~sqrt(eps): 1e-4 relative in the cost on jax 0.10)
+    alone = run_sweep(grid, ["greedy"], tmp_path / "alone", episodes=6, chunk_size=2,
+                      progress=False)  # fmt: skip
+    for row, own in zip([r for r in rows if r["scheme"] == "greedy"], alone, strict=True):
+        np.testing.assert_allclose(row["cost_mean"], own["cost_mean"], rtol=1e-6)
         assert row["verdict"] == "ties" and row["diff_mean"] == 0.0
 
 
