@@ -1,4 +1,5 @@
-"""PPO vs APG vs SAC vs TD3 at B_max = 40 kHz: training curves, a common final evaluation.
+"""PPO vs APG (from scratch, and distilled from mpc) vs SAC vs TD3 at B_max = 40 kHz:
+training curves, a common final evaluation.
 
     python -m experiments.algorithms [--quick] [--out DIR] [--seed 0] [--offpolicy-steps N]
 
@@ -14,7 +15,10 @@ Budgets (`budgets.algorithm_budget`): full mode trains 3 seeds each; PPO 4e5 env
 (the paper's); SAC and TD3 1e5 env steps: they do one gradient step (batch 256, five
 networks) per env step, which makes each of their env steps far dearer than PPO's on a
 CPU, and 1e5 steps is the budget at which off-policy methods are usually compared
-(sample efficiency; measured wall times: README "Results"); APG (model §6.3) 4e5.
+(sample efficiency; measured wall times: README "Results"); APG (model §6.3) 4e5; the
+distilled APG ("apgd") 100 DAgger steps from mpc (1024 env steps each) before its 4e5:
+its curve starts after the distillation (env steps and wall-clock seconds counted from
+the start, distillation included).
 Quick mode: 1 seed, ~1000 env steps each, 16 evaluation episodes.
 
 Outputs (in --out, default runs/algorithms): algorithms.csv (algorithm, seed, env_steps,
@@ -40,8 +44,9 @@ from sc3jax.evaluation.sweep import write_csv
 
 NAME = "algorithms"
 B_MAX = 40e3
-ALGORITHMS = ("ppo", "apg", "sac", "td3")
-LABELS = {"ppo": "PPO (tuned)", "apg": "APG (analytic gradients)", "sac": "SAC", "td3": "TD3"}
+ALGORITHMS = ("ppo", "apg", "apgd", "sac", "td3")
+LABELS = {"ppo": "PPO (tuned)", "apg": "APG (analytic gradients)",
+          "apgd": "APG distilled from mpc, fine-tuned", "sac": "SAC", "td3": "TD3"}  # fmt: skip
 
 
 def _curve_rows(algo: str, seeds: Sequence[int], metrics: dict, seconds: float) -> list[dict]:

@@ -49,20 +49,22 @@ def algorithm_budget(quick: bool, offpolicy_steps: int | None = None) -> dict[st
 
     SAC/TD3 do one gradient step per env step, so they get 1e5 steps in full mode (the
     budget at which off-policy methods are usually compared; wall times in README
-    "Results"), PPO the paper's 4e5, APG (the default agent) the same 4e5.
+    "Results"), PPO the paper's 4e5, APG (the default agent) the same 4e5, and APG
+    distilled from `teacher` (mpc; greedy in quick mode) for `distill_steps` DAgger
+    steps before the same 4e5.
     """
     if quick:
-        return {"seeds": 1, "ppo_steps": 1024, "apg_steps": 2048,
-                "offpolicy_steps": offpolicy_steps or 1000, "log_every": 250,
-                "episodes": 16}  # fmt: skip
-    return {"seeds": 3, "ppo_steps": 400_000, "apg_steps": 400_000,
-            "offpolicy_steps": offpolicy_steps or 100_000, "log_every": 2000,
-            "episodes": 1000}  # fmt: skip
+        return {"seeds": 1, "ppo_steps": 1024, "apg_steps": 2048, "distill_steps": 2,
+                "teacher": "greedy", "offpolicy_steps": offpolicy_steps or 1000,
+                "log_every": 250, "episodes": 16}  # fmt: skip
+    return {"seeds": 3, "ppo_steps": 400_000, "apg_steps": 400_000, "distill_steps": 100,
+            "teacher": "mpc", "offpolicy_steps": offpolicy_steps or 100_000,
+            "log_every": 2000, "episodes": 1000}  # fmt: skip
 
 
 def algorithm_configs(b: dict[str, Any], quick: bool) -> dict[str, Any]:
-    """The PPO ("tuned"), SAC and TD3 ("tuned": the expected-cost reward, scale 0.1) and
-    APG (its defaults) configs of experiments/algorithms.py under budget `b`."""
+    """The PPO ("tuned"), SAC and TD3 ("tuned": the expected-cost reward, scale 0.1), APG
+    (its defaults) and distilled APG configs of experiments/algorithms.py under budget `b`."""
     ppo_extra = {k: budget(True)[k] for k in PPO_FIELDS[1:]} if quick else {}
     shared = {"total_steps": b["offpolicy_steps"], "log_every": b["log_every"]}
     return {
@@ -72,4 +74,7 @@ def algorithm_configs(b: dict[str, Any], quick: bool) -> dict[str, Any]:
         "sac": sac.SACConfig(**shared, **sac.PRESETS["tuned"], ent_coef_init=0.1),
         "td3": td3.TD3Config(**shared, **td3.PRESETS["tuned"]),
         "apg": apg.APGConfig(total_steps=b["apg_steps"]),
+        "apgd": apg.APGConfig(
+            total_steps=b["apg_steps"], distill_steps=b["distill_steps"], teacher=b["teacher"]
+        ),  # fmt: skip
     }

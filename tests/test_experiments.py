@@ -221,13 +221,23 @@ def test_scheduling(runs, root):
 def test_algorithms(runs, root):
     payload = _run(runs, root, "algorithms")
     rows = _read_csv(root / "algorithms" / "algorithms.csv")
-    assert {r["algorithm"] for r in rows} == {"ppo", "apg", "sac", "td3"}
+    assert {r["algorithm"] for r in rows} == {"ppo", "apg", "apgd", "sac", "td3"}
     evals = [r for r in rows if r["env_steps"] == "eval"]
-    assert len(evals) == 4 and all(math.isfinite(float(r["cost"])) for r in evals)
-    assert [e["scheme"] for e in payload["evaluation"]] == ["equal", "ppo_seed0", "apg_seed0",
-                                                           "sac_seed0", "td3_seed0"]  # fmt: skip
+    assert len(evals) == 5 and all(math.isfinite(float(r["cost"])) for r in evals)
+    assert [e["scheme"] for e in payload["evaluation"]] == [
+        "equal",
+        "ppo_seed0",
+        "apg_seed0",
+        "apgd_seed0",
+        "sac_seed0",
+        "td3_seed0",
+    ]
     curve = [r for r in rows if r["env_steps"] != "eval"]
     assert all(float(r["wall_seconds"]) > 0 for r in curve)
+    # the distilled agent's curve starts after its DAgger steps (each a window of envs)
+    config = payload["configs"]["apgd"]
+    distilled = [int(r["env_steps"]) for r in curve if r["algorithm"] == "apgd"]
+    assert distilled[0] == (config["distill_steps"] + 1) * config["num_envs"] * config["window"]
     assert (root / "algorithms" / "algorithms.png").stat().st_size > 0
 
 
