@@ -158,7 +158,7 @@ def _random_problem(rng, n, K):
     return xhat, P, C, pi, y
 
 
-@pytest.mark.parametrize("n,K", [(4, 4), (5, 3), (3, 6)])
+@pytest.mark.parametrize("n,K", [(4, 4), (5, 3), (3, 6), (10, 10), (4, 9)])  # K > 6: loop
 def test_kalman_update_matches_textbook(x64, n, K):
     rng = np.random.default_rng(n * 10 + K)
     xhat, P, C, pi, y = _random_problem(rng, n, K)
@@ -173,6 +173,21 @@ def test_kalman_update_matches_textbook(x64, n, K):
     np.testing.assert_allclose(x_post, x_ref, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(P_post, P_ref, rtol=1e-10, atol=1e-12)
     np.testing.assert_array_equal(P_post, np.asarray(P_post).T)
+
+
+def test_the_gain_above_the_unrolled_size_calls_no_lapack():
+    """Above MAX_UNROLLED_SENSORS the gain is `control.solve`'s loop, not LAPACK's batched
+    triangular solve, which deadlocks on jax 0.10 when two devices run it at once (a
+    K = 10 APG training on 2 devices hung in `lapack_strsm_ffi`)."""
+    rng = np.random.default_rng(0)
+
+    def hlo(K):
+        _, P, C, pi, _ = _random_problem(rng, 10, K)
+        batched = jax.vmap(control.kalman_gain_whitened, in_axes=(None, None, 0))
+        return jax.jit(batched).lower(P, C, np.tile(pi, (64, 1))).as_text()
+
+    assert "lapack" not in hlo(control.MAX_UNROLLED_SENSORS + 1).lower()
+    assert "lapack" in hlo(control.MAX_UNROLLED_SENSORS).lower()  # the check can fail
 
 
 def test_kalman_update_float32_close_to_reference():

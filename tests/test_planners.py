@@ -12,7 +12,7 @@ from sc3jax import agents, schemes
 from sc3jax.evaluation import evaluate, paired_difference
 from sc3jax.evaluation.evaluate import _evaluate_jit, episode_metrics, rollout
 from sc3jax.evaluation.sweep import Grid, run_sweep
-from sc3jax.loop import env
+from sc3jax.loop import control, env
 from sc3jax.loop.scenario import paper_scenario
 from sc3jax.schemes import planning
 from sc3jax.schemes.episode import channel_sequence, run_episode
@@ -62,7 +62,7 @@ def test_posterior_matches_the_filter_and_is_finite_for_silent_sensors(x64):
 @pytest.mark.slow  # float64 compilation of the n x n form and its gradient
 def test_posterior_above_the_unrolled_size_matches_the_filter_and_its_gradient(x64):
     s = paper_scenario(system="k10", B_max=75e3)
-    assert s.num_sensors > planning.MAX_UNROLLED_SENSORS  # the Gauss–Jordan loop
+    assert s.num_sensors > control.MAX_UNROLLED_SENSORS  # the Gauss–Jordan loop
     states = _states(jax.random.PRNGKey(8), s, 6)
     B = jax.random.dirichlet(jax.random.PRNGKey(9), jnp.ones(10), (6,)) * s.B_max
     B = B.at[:3, :4].set(0.0)

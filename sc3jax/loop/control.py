@@ -81,6 +81,61 @@ def lqr(Phi: Array, Gamma: Array, Q: Array, R: Array) -> tuple[Array, Array, Arr
     return G, S, M
 
 
+#: Up to this size (K sensors, or n states in `greedy`'s n×n form) `solve` is unrolled
+#: elimination, and `greedy`'s objective is written with K×K quantities; above, loops.
+MAX_UNROLLED_SENSORS = 6
+
+
+def solve(A: Array, rhs: Array) -> Array:
+    """A⁻¹ rhs for A = I + Π Y (K, K), rhs (K, n), or for a symmetric A ⪰ I.
+
+    Gaussian elimination without pivoting: every leading principal minor of I + Π Y equals
+    det(I + Π½ Y_k Π½) ≥ 1 and every pivot is a Schur complement of I + Π½ Y Π½ ⪰ I, so
+    ≥ 1 (likewise for a symmetric A ⪰ I). Batched small LAPACK solves cost ~15 µs per 4×4
+    system on CPU; elimination is elementwise work that XLA fuses across the batch. Up to
+    `MAX_UNROLLED_SENSORS` it is unrolled (fastest); above, the unrolled program grows as
+    K³ and K = 10 did not finish compiling in 15 minutes inside the planners, so it is a
+    K-step loop (`_gauss_jordan`). Jittable, so written here rather than taken from LAPACK
+    (whose batched solves also deadlock on jax 0.10 when two devices run them at once).
+    """
+    K = A.shape[0]
+    if K > MAX_UNROLLED_SENSORS:
+        return _gauss_jordan(A, rhs)
+    rows = [A[i] for i in range(K)]
+    right = [rhs[i] for i in range(K)]
+    for j in range(K):  # forward elimination
+        for i in range(j + 1, K):
+            factor = rows[i][j] / rows[j][j]
+            rows[i] = rows[i] - factor * rows[j]
+            right[i] = right[i] - factor * right[j]
+    out: list[Array] = [right[0]] * K
+    for i in reversed(range(K)):  # back substitution
+        acc = right[i]
+        for k in range(i + 1, K):
+            acc = acc - rows[i][k] * out[k]
+        out[i] = acc / rows[i][i]
+    return jnp.stack(out)
+
+
+def _gauss_jordan(A: Array, rhs: Array) -> Array:
+    """A⁻¹ rhs by K pivot-free Gauss–Jordan steps in a `fori_loop` (the pivots are those
+    of Gaussian elimination, ≥ 1 here: `solve`); one-hot masks instead of dynamic
+    indexing keep each step elementwise (fusable across a vmapped batch)."""
+    K = A.shape[0]
+    eye = jnp.eye(K, dtype=A.dtype)
+
+    def step(j: Array, M: Array) -> Array:
+        mask = eye[j]
+        row = jnp.sum(mask[:, None] * M, axis=0)  # M[j]
+        pivot_row = row / jnp.sum(mask * row[:K])  # M[j] / M[j, j]
+        column = jnp.sum(M[:, :K] * mask[None, :], axis=1)  # M[:, j]
+        # every row i ≠ j loses M[i, j]·pivot_row; row j becomes pivot_row
+        return M - (column - mask)[:, None] * pivot_row[None, :]
+
+    M = jax.lax.fori_loop(0, K, step, jnp.concatenate([A, rhs], axis=1))
+    return M[:, K:]
+
+
 def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
     """Kalman quantities in the precision-weighted form that is safe at π_k = 0.
 
@@ -95,9 +150,12 @@ def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
     """
     Cw = safe_sqrt(pi)[:, None] * C
     Z = Cw @ P @ Cw.T + jnp.eye(C.shape[0], dtype=P.dtype)
-    # Z ⪰ I is SPD and well conditioned: Cholesky is exact enough and, for these tiny
-    # batched systems on CPU, faster than an LU solve.
-    # (Z^{-1} Cw P)^T = P Cw^T Z^{-1} since Z is symmetric.
+    # (Z^{-1} Cw P)^T = P Cw^T Z^{-1} since Z is symmetric. Z ⪰ I is SPD and well
+    # conditioned: up to MAX_UNROLLED_SENSORS a LAPACK Cholesky (exact enough and, for
+    # these tiny batched systems on CPU, faster than an LU solve); above, `solve`'s loop:
+    # jaxlib 0.10's batched LAPACK triangular solve deadlocks there on two devices.
+    if C.shape[0] > MAX_UNROLLED_SENSORS:
+        return solve(Z, Cw @ P).T, Cw
     Kw = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(Z), True), Cw @ P).T
     return Kw, Cw
 

@@ -11,10 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from sc3jax.loop import channel, env
+from sc3jax.loop.control import MAX_UNROLLED_SENSORS, solve
 from sc3jax.loop.env import EnvState
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes import planning
-from sc3jax.schemes.planning import MAX_UNROLLED_SENSORS, ZERO_SHARE, mirror_descent, nan_last
+from sc3jax.schemes.planning import ZERO_SHARE, mirror_descent, nan_last
 from sc3jax.schemes.rates import MAX_ENUMERATED_SENSORS, all_subsets, rate_fns, rising_branch
 from sc3jax.schemes.registry import register
 
@@ -161,7 +162,7 @@ def _state_form(P: Array, scenario: Scenario) -> CostAndGrad:
         P_t = L S^{-1} L^T,  tr(M P_t) = tr(S^{-1} N),
         ∂/∂π_k tr(M P_t) = −f_k^T S^{-1} N S^{-1} f_k
 
-    (Woodbury; exact at π_k = 0). S is solved by `planning.solve` (pivot-free: S ⪰ I).
+    (Woodbury; exact at π_k = 0). S is solved by `control.solve` (pivot-free: S ⪰ I).
     """
     s = scenario
     w, U = jnp.linalg.eigh(P)
@@ -172,7 +173,7 @@ def _state_form(P: Array, scenario: Scenario) -> CostAndGrad:
 
     def one(pi: Array, with_grad: bool) -> tuple[Array, Array | None]:
         S = eye + planning.matmul(F.T, pi[:, None] * F)
-        S_inv = planning.solve(S, eye)
+        S_inv = solve(S, eye)
         X = planning.matmul(S_inv, N)
         f = jnp.trace(X)
         if not with_grad:

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sc3jax.loop import channel, control, env
+from sc3jax.loop.control import solve
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes.rates import MAX_ENUMERATED_SENSORS, all_subsets
 
@@ -52,60 +53,6 @@ def matmul(A: Array, B: Array) -> Array:
     starts, paths and episodes, where XLA's batched dot costs ~3x the fused elementwise
     form on CPU (measured on the 4×4 paper system, forward and backward)."""
     return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
-
-
-#: Up to this size (K sensors, or n states in `greedy`'s n×n form) `solve` is unrolled
-#: elimination, and `greedy`'s objective is written with K×K quantities; above, loops.
-MAX_UNROLLED_SENSORS = 6
-
-
-def solve(A: Array, rhs: Array) -> Array:
-    """A⁻¹ rhs for A = I + Π Y (K, K), rhs (K, n), or for a symmetric A ⪰ I.
-
-    Gaussian elimination without pivoting: every leading principal minor of I + Π Y equals
-    det(I + Π½ Y_k Π½) ≥ 1 and every pivot is a Schur complement of I + Π½ Y Π½ ⪰ I, so
-    ≥ 1 (likewise for a symmetric A ⪰ I). Batched small LAPACK solves cost ~15 µs per 4×4
-    system on CPU; elimination is elementwise work that XLA fuses across the batch. Up to
-    `MAX_UNROLLED_SENSORS` it is unrolled (fastest); above, the unrolled program grows as
-    K³ and K = 10 did not finish compiling in 15 minutes inside the planners, so it is a
-    K-step loop (`_gauss_jordan`).
-    """
-    K = A.shape[0]
-    if K > MAX_UNROLLED_SENSORS:
-        return _gauss_jordan(A, rhs)
-    rows = [A[i] for i in range(K)]
-    right = [rhs[i] for i in range(K)]
-    for j in range(K):  # forward elimination
-        for i in range(j + 1, K):
-            factor = rows[i][j] / rows[j][j]
-            rows[i] = rows[i] - factor * rows[j]
-            right[i] = right[i] - factor * right[j]
-    out: list[Array] = [right[0]] * K
-    for i in reversed(range(K)):  # back substitution
-        acc = right[i]
-        for k in range(i + 1, K):
-            acc = acc - rows[i][k] * out[k]
-        out[i] = acc / rows[i][i]
-    return jnp.stack(out)
-
-
-def _gauss_jordan(A: Array, rhs: Array) -> Array:
-    """A⁻¹ rhs by K pivot-free Gauss–Jordan steps in a `fori_loop` (the pivots are those
-    of Gaussian elimination, ≥ 1 here: `solve`); one-hot masks instead of dynamic
-    indexing keep each step elementwise (fusable across a vmapped batch)."""
-    K = A.shape[0]
-    eye = jnp.eye(K, dtype=A.dtype)
-
-    def step(j: Array, M: Array) -> Array:
-        mask = eye[j]
-        row = jnp.sum(mask[:, None] * M, axis=0)  # M[j]
-        pivot_row = row / jnp.sum(mask * row[:K])  # M[j] / M[j, j]
-        column = jnp.sum(M[:, :K] * mask[None, :], axis=1)  # M[:, j]
-        # every row i ≠ j loses M[i, j]·pivot_row; row j becomes pivot_row
-        return M - (column - mask)[:, None] * pivot_row[None, :]
-
-    M = jax.lax.fori_loop(0, K, step, jnp.concatenate([A, rhs], axis=1))
-    return M[:, K:]
 
 
 def predict(P_post: Array, scenario: Scenario) -> Array:
