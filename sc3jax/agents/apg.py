@@ -111,9 +111,12 @@ class APGConfig:
         check = ConfigChecker(self)
         check.ints(("total_steps", "num_envs", "window", "hidden"), 1)
         check.ints(("progress_every", "distill_steps"), 0)
-        causal = ", ".join(_causal_names())
-        check.require(_is_causal_scheme(self.teacher), "teacher",
-                      f"must be a causal registered scheme ({causal})")  # fmt: skip
+        if not _is_causal_scheme(self.teacher):  # the list of names only for the message
+            check.require(
+                False,
+                "teacher",
+                f"must be a causal registered scheme ({', '.join(_causal_names())})",
+            )
         check.bools(("normalize_obs",))
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
         check.require(
