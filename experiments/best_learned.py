@@ -24,13 +24,11 @@ Writes best_learned.{csv,json} to DIR (runs/best_learned).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
 from experiments import setup
-from sc3jax.files import atomic_target
 
 NAME = "best_learned"
 GROUPS: dict[str, dict[str, Any]] = {
@@ -156,12 +154,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out = setup.out_dir(args, NAME)
     budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps}
     rows = [row for name in args.groups for row in _group_rows(name, args, budget)]
-    fields = sorted({k for r in rows for k in r}, key=lambda k: (k not in rows[0], k))
     paths = setup.output_paths(out, NAME)
-    with atomic_target(paths["csv"]) as tmp, open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(rows)
+    setup.write_rows_csv(paths["csv"], rows)
     learned = [r for r in rows if r["scheme"].startswith("apg_")]
     summary = {r: sum(x[f"vs_{r}"] == "beats" for x in learned) for r in REFERENCES}
     payload = {"rows": rows, "beats": summary, "agents": len(learned),

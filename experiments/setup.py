@@ -79,6 +79,20 @@ def write_json(path: Path, payload: dict) -> None:
     write_atomic(path, json_text(payload))
 
 
+def write_rows_csv(path: Path, rows: Sequence[dict]) -> None:
+    """Write `rows` (dicts) as CSV atomically: the first row's columns first, then any
+    column only later rows have (sorted); a missing value is an empty field."""
+    import csv
+
+    from sc3jax.files import atomic_target
+
+    fields = sorted({k for r in rows for k in r}, key=lambda k: (k not in rows[0], k))
+    with atomic_target(path) as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def load_average() -> list[float] | None:
     try:
         return [round(x, 2) for x in os.getloadavg()]

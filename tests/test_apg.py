@@ -72,7 +72,7 @@ def test_differentiable_covariance_is_the_environments(x64):
             state.actor_params, state.obs_stats, keys_t, env_state, s, config
         )
         obs = jax.vmap(env.observe, in_axes=(0, None))(env_state, s)
-        action = apg.actor_action(state.actor_params, obs, state.obs_stats, config)
+        action = apg.actor_action(state.actor_params, obs, state.obs_stats, config, s)
         B = action_to_bandwidth(action, s.B_max)
         theirs = jax.vmap(env.step_bandwidth, in_axes=(0, 0, 0, None))(
             jax.vmap(lambda k: jax.random.split(k)[0])(keys_t), env_state, B, s
@@ -180,8 +180,8 @@ def _share_error(state, scenario, config, teacher, key):
     _, (_, records) = apg.window_loss(state.actor_params, state.obs_stats, state.env_state,
                                       keys, scenario, config)  # fmt: skip
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), records)
-    mine = action_to_bandwidth(apg.actor_action(state.actor_params, flat["obs"],
-                                                state.obs_stats, config), 1.0)  # fmt: skip
+    action = apg.actor_action(state.actor_params, flat["obs"], state.obs_stats, config, scenario)
+    mine = action_to_bandwidth(action, 1.0)
     B = jax.vmap(schemes.get_scheme(teacher), in_axes=(0, 0, None))(
         jax.random.split(key, config.batch_size), flat["state"], scenario
     )

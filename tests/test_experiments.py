@@ -37,7 +37,8 @@ AXES = {"cost_vs_bmax": ["B_max"], "state_input_cost": ["B_max"], "throughput": 
 #: Every module of experiments/ (importing any of them must not touch JAX or XLA_FLAGS).
 MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGURES,
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
-           "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo")  # fmt: skip
+           "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
+           "transfer")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -272,3 +273,33 @@ def test_benchmarks_run(capsys):
     )  # fmt: skip
     out = capsys.readouterr().out
     assert "µs/cycle" in out and "equal: cost" in out and "seed 0: eval cost" in out
+
+
+@pytest.mark.slow
+def test_transfer_runs(tmp_path):
+    """The token-policy transfer script at tiny sizes: one agent trained at K = 3, the
+    references and the transferred agent at K = 3 and 5, paired verdicts written."""
+    payload = importlib.import_module("experiments.transfer").main(
+        ["--sensors", "3", "5", "--train-at", "--transfer-from", "3", "--episodes", "4",
+         "--steps", "1024", "--out", str(tmp_path)]
+    )  # fmt: skip
+    schemes = {(r["num_sensors"], r["scheme"]) for r in payload["rows"]}
+    assert schemes == {
+        (K, s)
+        for K in (3, 5)
+        for s in ("equal", "sensing", "communication", "greedy", "transfer_seed0")
+    }
+    learned = [r for r in payload["rows"] if r["scheme"] == "transfer_seed0"]
+    assert all(r["vs_greedy"] in ("beats", "ties", "trails") for r in learned)
+    assert (tmp_path / "transfer.csv").stat().st_size > 0
+
+
+def test_transfer_refuses_bad_flags(capsys):
+    """Bad sizes exit with status 2 and one line naming the flag, before any training."""
+    module = importlib.import_module("experiments.transfer")
+    for argv, flag in ((["--sensors", "0"], "--sensors"), (["--seeds", "0"], "--seeds"),
+                       (["--khz-per-sensor", "-1"], "--khz-per-sensor")):  # fmt: skip
+        with pytest.raises(SystemExit) as exc:
+            module.main(argv)
+        assert exc.value.code == 2
+        assert capsys.readouterr().err.strip().startswith(f"transfer: {flag}:")

@@ -69,6 +69,7 @@ from sc3jax.agents.networks import HIDDEN, dummy_observation
 from sc3jax.agents.normalization import RunningStats
 from sc3jax.agents.offpolicy import Actor
 from sc3jax.agents.registry import AgentSpec, register_agent
+from sc3jax.agents.tokens import TokenActor, dummy_tokens, sensor_tokens
 from sc3jax.loop.env import EnvState, Observation, observation_sizes, observe, reset, step_bandwidth
 from sc3jax.loop.reward import cost_floor
 from sc3jax.loop.scenario import Scenario
@@ -79,8 +80,16 @@ from sc3jax.schemes.registry import BoundScheme, Scheme, get_scheme, scheme_name
 Array = jax.Array
 Params = Any
 
-#: Named configurations: "default" is the class defaults (`sc3jax train`'s agent).
-PRESETS: dict[str, dict[str, Any]] = {"default": {}}
+#: Actor networks: the paper's three-path trunk (`offpolicy.Actor`, fixed K) or the
+#: sensor-token network (`tokens.TokenActor`, any K; its features are scaled by
+#: construction, so it takes no observation normalisation).
+NETWORKS = ("three_path", "tokens")
+#: Named configurations: "default" is the class defaults (`sc3jax train`'s agent);
+#: "tokens" the sensor-token actor (model §6.4), which transfers across K.
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "tokens": {"network": "tokens", "normalize_obs": False},
+}
 #: The float fields `train_many` can trace (arithmetic only).
 TRACEABLE = ("learning_rate", "max_grad_norm")
 #: Consecutive non-finite gradients `optax.apply_if_finite` skips before it applies one.
@@ -106,6 +115,7 @@ class APGConfig:
     # their env steps come on top of total_steps): learn the planner, then fine-tune
     distill_steps: int = 0
     teacher: str = "mpc"
+    network: str = "three_path"  # NETWORKS
 
     def __post_init__(self) -> None:
         check = ConfigChecker(self)
@@ -118,6 +128,12 @@ class APGConfig:
                 f"must be a causal registered scheme ({', '.join(_causal_names())})",
             )
         check.bools(("normalize_obs",))
+        check.choice("network", NETWORKS)
+        check.require(
+            not (self.network == "tokens" and self.normalize_obs),
+            "normalize_obs",
+            "must be off with network 'tokens' (its features are scaled by construction)",
+        )
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
         check.require(
             self.total_steps >= self.batch_size,
@@ -159,12 +175,26 @@ def make_optimizer(config: APGConfig) -> optax.GradientTransformation:
     return optax.apply_if_finite(inner, MAX_SKIPPED_STEPS)
 
 
-def actor_action(params: Params, obs: Observation, stats: RunningStats, config: APGConfig) -> Array:
-    """a = tanh(f(o)) ∈ (−1, 1)^K, o normalised first when `config.normalize_obs`."""
+def actor_action(
+    params: Params, obs: Observation, stats: RunningStats, config: APGConfig, scenario: Scenario
+) -> Array:
+    """a = tanh(f(o)) ∈ (−1, 1)^K, o normalised first when `config.normalize_obs`; the
+    token network reads `sensor_tokens(o, scenario)` instead (model §6.4)."""
+    if config.network == "tokens":
+        return jnp.tanh(TokenActor(config.hidden).apply(params, sensor_tokens(obs, scenario)))
     if config.normalize_obs:
         obs = stats.normalize(obs, config.obs_clip)
     K = obs.channel.shape[-1]
     return jnp.tanh(Actor(K, 1, config.hidden).apply(params, obs))
+
+
+def init_actor(key: Array, scenario: Scenario, config: APGConfig) -> Params:
+    """Fresh actor parameters (policy gain 0.01: the equal split) for `config.network`."""
+    dtype = scenario.P1.dtype
+    if config.network == "tokens":
+        return TokenActor(config.hidden).init(key, dummy_tokens(dtype))
+    dummy = dummy_observation(observation_sizes(scenario), dtype)
+    return Actor(scenario.num_sensors, 1, config.hidden).init(key, dummy)
 
 
 def init_state(key: Array, scenario: Scenario, config: APGConfig) -> TrainState:
@@ -174,9 +204,7 @@ def init_state(key: Array, scenario: Scenario, config: APGConfig) -> TrainState:
     key, k_actor, k_reset = jax.random.split(key, 3)
     sizes = observation_sizes(scenario)
     dtype = scenario.P1.dtype
-    params = Actor(scenario.num_sensors, 1, config.hidden).init(
-        k_actor, dummy_observation(sizes, dtype)
-    )
+    params = init_actor(k_actor, scenario, config)
     keys = jax.random.split(k_reset, config.num_envs)
     env_state, _ = jax.vmap(reset, in_axes=(0, None))(keys, scenario)
     return TrainState(
@@ -208,7 +236,7 @@ def differentiable_cycle(
     """
     s = scenario
     obs = observe(env_state, s)
-    B = action_to_bandwidth(actor_action(params, obs, stats, config), s.B_max)
+    B = action_to_bandwidth(actor_action(params, obs, stats, config, s), s.B_max)
     P_post = planning.posterior(env_state.P, env_state.xhat, env_state.h2, B, s)
     next_state, _, _, done, info = with_auto_reset(step_bandwidth)(key, env_state, B, s)
     P_next = jnp.where(done, next_state.P, planning.predict(P_post, s))
@@ -341,7 +369,8 @@ def distill_step(
     target = planning.bandwidth_shares(B)
 
     def loss(params: Params) -> Array:
-        shares = action_to_bandwidth(actor_action(params, obs, state.obs_stats, config), 1.0)
+        action = actor_action(params, obs, state.obs_stats, config, scenario)
+        shares = action_to_bandwidth(action, 1.0)
         return jnp.mean(jnp.sum((shares - target) ** 2, axis=-1))
 
     value, grads = jax.value_and_grad(loss)(state.actor_params)
@@ -401,11 +430,17 @@ def policy_params(state: TrainState) -> tuple[Params, RunningStats]:
 
 
 def policy_action(
-    policy: tuple[Params, RunningStats], obs: Observation, config: APGConfig
+    policy: tuple[Params, RunningStats],
+    obs: Observation,
+    config: APGConfig,
+    scenario: Scenario | None = None,
 ) -> Array:
-    """The deterministic action tanh(f(o)) ∈ (−1, 1)^K (model §3.6 `drl`)."""
+    """The deterministic action tanh(f(o)) ∈ (−1, 1)^K (model §3.6 `drl`); the token
+    network needs the `scenario` it allocates in (any number of sensors)."""
     params, stats = policy
-    return actor_action(params, obs, stats, config)
+    if config.network == "tokens" and scenario is None:
+        raise ValueError("policy_action: the token network reads the scenario; pass scenario=")
+    return actor_action(params, obs, stats, config, scenario)
 
 
 #: `train(key, scenario) -> (TrainState, metrics)`: `num_updates` gradient steps as one
@@ -429,5 +464,6 @@ AGENT = register_agent(
         policy_action=policy_action,
         traceable=TRACEABLE,
         default_preset="default",
+        reads_scenario=lambda config: config.network == "tokens",
     )
 )

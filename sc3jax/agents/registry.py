@@ -47,12 +47,15 @@ class AgentSpec:
         metrics record (a PPO update, an off-policy logging cycle).
       num_records: config -> the records of a whole run.
       policy_params: train state -> the pytree the deterministic actor needs.
-      policy_action: (policy_params, obs, config) -> deterministic action.
+      policy_action: (policy_params, obs, config) -> deterministic action; where
+        `reads_scenario(config)`, (policy_params, obs, config, scenario).
       action_type: config -> the action map's name ("allocation" or "scheduling").
       traceable: the config's float fields that may be traced (`train_many`'s
         `hyperparameters`): used only in arithmetic, never in Python control flow.
       default_preset: the preset `sc3jax train --algo NAME` uses when none is given
         ("" for the config's defaults).
+      reads_scenario: config -> whether the actor also reads the scenario it allocates
+        in (the sensor-token network, model §6.4, which serves any number of sensors).
     """
 
     name: str
@@ -68,6 +71,15 @@ class AgentSpec:
     traceable: tuple[str, ...] = ()
     default_preset: str = ""
     start_state: Callable[[Array, Scenario, Any], Any] | None = None
+    reads_scenario: Callable[[Any], bool] = lambda config: False  # noqa: E731
+
+    def act(self, params: Any, obs: Observation, config: Any, scenario: Scenario | None) -> Array:
+        """`policy_action`, given the scenario where the actor reads it."""
+        if not self.reads_scenario(config):
+            return self.policy_action(params, obs, config)
+        if scenario is None:
+            raise ValueError(f"{self.name}: this actor reads the scenario; pass scenario=")
+        return self.policy_action(params, obs, config, scenario)
 
     def first_state(self, key: Array, scenario: Scenario, config: Any) -> Any:
         """`start_state`, or `init_state` for agents without one."""
@@ -209,11 +221,17 @@ def _checked_hyperparameters(
     return out
 
 
-def make_actor(state: Any, config: Any) -> Callable[[Observation], Array]:
-    """The trained agent's deterministic actor obs -> action (normalisation included)."""
+def make_actor(
+    state: Any, config: Any, scenario: Scenario | None = None
+) -> Callable[[Observation], Array]:
+    """The trained agent's deterministic actor obs -> action (normalisation included);
+    `scenario` is the one it allocates in, needed where the actor reads it (the
+    sensor-token network, which then serves that scenario's number of sensors)."""
     spec = spec_of(config)
     params = spec.policy_params(state)
-    return lambda obs: spec.policy_action(params, obs, config)
+    if spec.reads_scenario(config) and scenario is None:
+        raise ValueError(f"make_actor: this {spec.name} actor reads the scenario; pass scenario=")
+    return lambda obs: spec.act(params, obs, config, scenario)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,8 +243,8 @@ class AgentPolicy:
 
     def __call__(self, params: Any) -> Scheme:
         spec = spec_of(self.config)
-        actor = lambda obs: spec.policy_action(params, obs, self.config)  # noqa: E731
-        return actor_scheme(actor, spec.action_type(self.config))
+        actor = lambda obs, scenario: spec.act(params, obs, self.config, scenario)  # noqa: E731
+        return actor_scheme(actor, spec.action_type(self.config), reads_scenario=True)
 
 
 def as_scheme(state: Any, config: Any, name: str = "drl") -> BoundScheme:

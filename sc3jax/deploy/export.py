@@ -120,6 +120,10 @@ def export_actor_npz(state: Any, config: Any, path: str | Path) -> Path:
     from sc3jax.files import atomic_target
 
     spec = agents.spec_of(config)
+    if spec.reads_scenario(config):
+        raise ValueError(f"export: the {spec.name} sensor-token actor is not exportable to "
+                         "NumPy (its features need the scenario); deploy it with "
+                         "OnlineAllocator")  # fmt: skip
     policy_params = spec.policy_params(state)
     if spec.name == "ppo":
         layout, arrays, obs_stats = _ppo_layout(policy_params, config)

@@ -176,7 +176,7 @@ class OnlineAllocator:
         spec = agents.spec_of(config)
         self.config, self.scenario = config, scenario
         self.policy_params = spec.policy_params(state)
-        actor = agents.make_actor(state, config)
+        actor = agents.make_actor(state, config, scenario)
         action_map = agents.action_map_of(config)
         self._allocate = jax.jit(make_allocate(actor, scenario, action_map))
         self._update = jax.jit(_packed_info(make_update(scenario)))

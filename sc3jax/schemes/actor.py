@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import jax
 
-from sc3jax.loop.env import EnvState, Observation, observe
+from sc3jax.loop.env import EnvState, observe
 from sc3jax.loop.scenario import Scenario
 from sc3jax.loop.wrappers import get_action_map
 from sc3jax.schemes.registry import Scheme
@@ -14,13 +14,17 @@ from sc3jax.schemes.registry import Scheme
 Array = jax.Array
 
 
-def actor_scheme(actor: Callable[[Observation], Array], action: str = "allocation") -> Scheme:
+def actor_scheme(
+    actor: Callable[..., Array], action: str = "allocation", reads_scenario: bool = False
+) -> Scheme:
     """The scheme B = action_map(actor(o_t), B_max) of an actor on the hub's observation.
 
     Args:
-      actor: obs -> action (deterministic), e.g. `sc3jax.agents.make_actor(state, config)`.
+      actor: obs -> action (deterministic), e.g. `sc3jax.agents.make_actor(state, config)`;
+        with `reads_scenario`, (obs, scenario) -> action (an actor for any scenario).
       action: the actor's action type, a key of `sc3jax.loop.wrappers.ACTION_MAPS`
         ("allocation": eq. B_k; "scheduling": equal split over the scheduled sensors).
+      reads_scenario: whether `actor` takes the scenario as its second argument.
 
     Returns:
       scheme(key, state, scenario) -> B (K,); the key is unused.
@@ -28,6 +32,8 @@ def actor_scheme(actor: Callable[[Observation], Array], action: str = "allocatio
     action_map = get_action_map(action)
 
     def scheme(key: Array, state: EnvState, scenario: Scenario) -> Array:
-        return action_map(actor(observe(state, scenario)), scenario.B_max)
+        obs = observe(state, scenario)
+        action = actor(obs, scenario) if reads_scenario else actor(obs)
+        return action_map(action, scenario.B_max)
 
     return scheme

@@ -1,0 +1,202 @@
+"""A policy over sensor tokens: any number of sensors, one set of weights (model §6.4).
+
+The paper's networks read the observation as three fixed-size groups (K SNRs, x̂, the
+n(n+1)/2 entries of P), so a network trained for K sensors cannot allocate for another
+K. Here each sensor is a token of features computed from the same observation and the
+scenario's constants (what the hub knows), and one permutation-equivariant network maps
+the set of tokens to one score per sensor:
+
+    tokens = sensor_tokens(obs, scenario)      # SensorTokens(sensors (K, F), context (G,))
+    scores = TokenActor(hidden).apply(params, tokens)   # (K,)
+
+Sensor k's token (model §6.4): its equal-share SNR (the observation's channel entry); the
+prior predictability of its reading c_kᵀ P c_k / σ²_y,k; at bandwidths s·B_max/K for the
+shares s in `SHARES`, the fraction of tr(M P) that its reading alone would remove,
+
+    δ_k(B) / tr(M P),  δ_k(B) = π_k(B) c_kᵀ P M P c_k / (1 + π_k(B) c_kᵀ P c_k),
+
+(the rank-one Kalman update of sensor k alone, model §1.6, §1.12), with π_k(B) its total
+noise precision at bandwidth B through the finite-blocklength rate and the distortion
+(model §1.3–1.4): the token carries the shape of the sensor's rate curve (zero below
+its onset, saturating past its peak) in units of what it is worth to the controller;
+and the marginal worths: with every sensor at its equal share (posterior P_eq), the
+change of tr(M P_t) when sensor k alone moves to the shares in `MARGINAL_SHARES` (the
+same rank-one form from P_eq with precision change π_k(s) − π_k(1)), which says how
+redundant sensor k is given the others. Each worth enters as a fraction and on a
+signed log scale. The context is log(1 + tr(M P)).
+
+The network (deep sets with a pooled context, Zaheer et al. 2017): a shared per-token
+MLP e_k = φ(f_k); a context c = ψ(mean_k e_k, max_k e_k, g); a shared output
+z_k = ρ(e_k, c) ∈ R. Permuting the sensors permutes the scores, and the weights do not
+depend on K. The agent maps scores to shares as every allocation agent does (paper eq.
+B_k on a_k = tanh(z_k)), which is a valid action for any K.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from sc3jax.agents.networks import HIDDEN, HIDDEN_GAIN, POLICY_GAIN, dense
+from sc3jax.loop import channel, env
+from sc3jax.loop.env import Observation
+from sc3jax.loop.scenario import Scenario
+from sc3jax.schemes import planning
+
+Array = jax.Array
+
+#: Bandwidths, as multiples of the equal share B_max/K, at which each token reads the
+#: worth of its sensor's reading.
+SHARES = (0.25, 0.5, 1.0, 2.0, 4.0)
+#: The shares (all but the equal one) to which a sensor is moved, the others staying at
+#: their equal shares, in the marginal features.
+MARGINAL_SHARES = (0.0, 0.5, 2.0, 4.0)
+#: Scale of the worth fractions' log features (and floor of a rank-one denominator).
+WORTH_FLOOR = 1e-6
+#: Features per sensor token: channel, predictability, then the worths alone and the
+#: marginal ones, each as a fraction of tr(M P) and on a signed log scale.
+NUM_FEATURES = 2 + 2 * len(SHARES) + 2 * len(MARGINAL_SHARES)
+#: Context features: log(1 + tr(M P)).
+NUM_CONTEXT = 1
+
+
+class SensorTokens(NamedTuple):
+    """The token network's input: per-sensor features and the shared context."""
+
+    sensors: Array  # (..., K, NUM_FEATURES)
+    context: Array  # (..., NUM_CONTEXT)
+    affinity: Array  # (..., K, K) squared prior correlation of the sensors' readings
+
+
+def covariance_from_observation(cov: Array, num_states: int) -> Array:
+    """P (n, n) from the observation's cov group, the inverse of its scaling
+    sign(P) log(1 + |P|) on the upper triangle (model §1.11)."""
+    upper = jnp.sign(cov) * jnp.expm1(jnp.abs(cov))
+    rows, cols = jnp.triu_indices(num_states)
+    P = jnp.zeros((num_states, num_states), cov.dtype).at[rows, cols].set(upper)
+    return P + jnp.triu(P, 1).T
+
+
+def channel_from_observation(snr_scaled: Array, scenario: Scenario) -> Array:
+    """|h_k|² (K,) from the observation's channel group (the equal-share SNR in dB over
+    `env.CHANNEL_DB_SCALE`); a reading at the floor gives the floor's |h|²."""
+    s = scenario
+    snr_equal = 10.0 ** (snr_scaled * (env.CHANNEL_DB_SCALE / 10.0))
+    return snr_equal * s.B_max * s.N0 / (s.p * s.num_sensors)
+
+
+def _precision(share: float, h2: Array, signal_var: Array, scenario: Scenario) -> Array:
+    """π_k (K,) of every sensor at bandwidth share·B_max/K (model §1.3–1.4)."""
+    s = scenario
+    B = jnp.full_like(h2, share) * s.B_max / s.num_sensors
+    D = channel.throughput_bits(channel.fbl_rate(B, h2, s.p, s.N0, s.T, s.eps), s.T)
+    return channel.total_noise_precision(
+        channel.distortion_precision(D, s.rho, signal_var), s.sigma_w2
+    )
+
+
+def _signed_log(x: Array) -> Array:
+    """sign(x) log(1 + |x| / WORTH_FLOOR) / log(1 / WORTH_FLOOR): fractions of tr(M P)
+    on a log scale, 0 at 0, ±1 at ±1."""
+    return jnp.sign(x) * jnp.log1p(jnp.abs(x) / WORTH_FLOOR) / jnp.log1p(1.0 / WORTH_FLOOR)
+
+
+def _tokens_one(obs: Observation, scenario: Scenario) -> SensorTokens:
+    s = scenario
+    P = covariance_from_observation(obs.cov, s.num_states)
+    h2 = channel_from_observation(obs.channel, s)
+    tiny = jnp.finfo(P.dtype).tiny
+    signal_var = env.signal_variance(obs.xhat, P, s)
+    trace_MP = jnp.maximum(jnp.sum(s.M * P), tiny)  # tr(M P), M and P symmetric
+    pi = {share: _precision(share, h2, signal_var, s) for share in {*SHARES, *MARGINAL_SHARES}}
+
+    def rank_one(P_base: Array, delta_pi: Array) -> Array:
+        """tr(M P_base) − tr(M P') / tr(M P) of changing each sensor's precision alone by
+        delta_pi (K,): P' = P_base − Δπ P_base c cᵀ P_base / (1 + Δπ cᵀ P_base c)."""
+        b = jnp.einsum("kn,nm,km->k", s.C, P_base, s.C)
+        a = jnp.einsum("kn,nm,km->k", s.C, P_base @ s.M @ P_base, s.C)
+        # 1 + Δπ b ≥ 1/(1 + π cᵀP₋ₖc) > 0; floored where rounding could reach 0
+        return delta_pi * a / jnp.maximum(1.0 + delta_pi * b, WORTH_FLOOR) / trace_MP
+
+    alone = jnp.stack([rank_one(P, pi[share]) for share in SHARES], axis=-1)
+    # every sensor at its equal share, then one sensor moved to share·B_max/K
+    P_equal = planning.posterior(P, obs.xhat, h2, jnp.full_like(h2, s.B_max / s.num_sensors), s)
+    moved = jnp.stack([rank_one(P_equal, pi[share] - pi[1.0])
+                       for share in MARGINAL_SHARES], axis=-1)  # fmt: skip
+    predictability = jnp.einsum("kn,nm,km->k", s.C, P, s.C) / jnp.maximum(signal_var, tiny)
+    sensors = jnp.concatenate(
+        [obs.channel[:, None], predictability[:, None], alone, _signed_log(alone), moved,
+         _signed_log(moved)], axis=-1,
+    )  # fmt: skip
+    return SensorTokens(sensors, jnp.log1p(trace_MP)[None], reading_affinity(P, s.C))
+
+
+def reading_affinity(P: Array, C: Array) -> Array:
+    """ρ_kj = (c_kᵀ P c_j)² / (c_kᵀ P c_k · c_jᵀ P c_j) ∈ [0, 1] (K, K): the squared prior
+    correlation of sensors k and j's readings (1 for two sensors of the same state, 0 for
+    independent ones; 1 on the diagonal, also for a sensor of a state known exactly)."""
+    Y = C @ P @ C.T
+    diag = jnp.diagonal(Y)
+    scale = diag[:, None] * diag[None, :]
+    tiny = jnp.finfo(P.dtype).tiny
+    rho = jnp.where(scale > tiny, Y**2 / jnp.where(scale > tiny, scale, 1.0), 0.0)
+    return jnp.clip(rho, 0.0, 1.0).at[jnp.diag_indices(C.shape[0])].set(1.0)
+
+
+def sensor_tokens(obs: Observation, scenario: Scenario) -> SensorTokens:
+    """The tokens of the hub's raw observation `obs` (any leading batch axes) in the
+    unbatched `scenario` (see the module docstring).
+
+    Args:
+      obs: `env.observe`'s observation (not normalised), shape (..., group size).
+      scenario: the scenario it was observed in (C, M, the rate and distortion constants).
+
+    Returns:
+      `SensorTokens` with sensors (..., K, NUM_FEATURES), context (..., NUM_CONTEXT).
+    """
+    fn = _tokens_one
+    for _ in range(obs.channel.ndim - 1):
+        fn = jax.vmap(fn, in_axes=(0, None))
+    return fn(obs, scenario)
+
+
+class TokenActor(nn.Module):
+    """Deep sets with a pooled context and affinity-weighted messages: one score per
+    sensor token (see the module docstring); the output layer has SB3's policy gain
+    0.01, so an untrained actor allocates the equal split."""
+
+    hidden: int = HIDDEN
+
+    @nn.compact
+    def __call__(self, tokens: SensorTokens) -> Array:
+        h = self.hidden
+        e = jnp.tanh(dense(h, HIDDEN_GAIN, name="embed_0")(tokens.sensors))
+        e = jnp.tanh(dense(h, HIDDEN_GAIN, name="embed_1")(e))  # (..., K, h)
+        pooled = jnp.concatenate([jnp.mean(e, axis=-2), jnp.max(e, axis=-2), tokens.context],
+                                 axis=-1)  # fmt: skip
+        context = jnp.tanh(dense(h, HIDDEN_GAIN, name="context")(pooled))  # (..., h)
+        rho = tokens.affinity
+        # what the sensors that read (nearly) the same thing carry: their affinity-weighted
+        # mean, and the affinity-weighted max of e + 1 ∈ (0, 2) (−1: none correlated)
+        mean_of_peers = jnp.einsum("...kj,...jh->...kh", rho, e) / jnp.sum(
+            rho, axis=-1, keepdims=True
+        )
+        max_of_peers = jnp.max(rho[..., :, :, None] ** 4 * (e[..., None, :, :] + 1), axis=-2) - 1
+        joined = jnp.concatenate(
+            [e, mean_of_peers, max_of_peers, jnp.broadcast_to(context[..., None, :], e.shape)],
+            axis=-1,
+        )
+        z = jnp.tanh(dense(h, HIDDEN_GAIN, name="output_0")(joined))
+        return dense(1, POLICY_GAIN, name="out")(z)[..., 0]
+
+
+def dummy_tokens(dtype: Any = jnp.float32, num_sensors: int = 1) -> SensorTokens:
+    """Zero tokens of `num_sensors` sensors: the shapes `TokenActor.init` needs."""
+    return SensorTokens(
+        jnp.zeros((num_sensors, NUM_FEATURES), dtype),
+        jnp.zeros((NUM_CONTEXT,), dtype),
+        jnp.eye(num_sensors, dtype=dtype),
+    )

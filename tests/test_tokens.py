@@ -1,0 +1,194 @@
+"""The sensor-token policy (`sc3jax.agents.tokens`, model §6.4): its features against the
+Kalman filter they summarise (float64), permutation equivariance, one set of weights for
+any K, and the APG agent that trains it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sc3jax import agents, env, paper_scenario
+from sc3jax.agents import apg, tokens
+from sc3jax.deploy.export import export_actor_npz
+from sc3jax.deploy.online import OnlineAllocator
+from sc3jax.evaluation.evaluate import evaluate, paired_difference
+from sc3jax.loop.wrappers import action_to_bandwidth
+
+TINY = {"num_envs": 16, "window": 16, "hidden": 16}
+
+
+def _visited_state(scenario, seed=0, cycles=3):
+    """A state after a reset and a few equal-split cycles (P away from P1)."""
+    key = jax.random.key(seed)
+    state, _ = env.reset(key, scenario)
+    for k in jax.random.split(key, cycles):
+        B = jnp.full((scenario.num_sensors,), scenario.B_max / scenario.num_sensors)
+        state = env.step_bandwidth(k, state, B, scenario)[0]
+    return state
+
+
+def test_observation_inverts_to_the_covariance_and_the_channel(x64):
+    """P and |h|² recovered from the observation's scaled groups equal the state's."""
+    s = paper_scenario(num_sensors=7, dtype=jnp.float64)
+    state = _visited_state(s)
+    obs = env.observe(state, s)
+    P = tokens.covariance_from_observation(obs.cov, s.num_states)
+    np.testing.assert_allclose(P, state.P, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(tokens.channel_from_observation(obs.channel, s), state.h2,
+                               rtol=1e-10)  # fmt: skip
+
+
+@pytest.mark.parametrize("mode", ["innovation", "second_moment"])
+def test_worth_is_the_cost_one_sensor_alone_removes(x64, mode):
+    """Each token's worth at share s equals tr(M P) − tr(M P_t) of the Kalman update with
+    that sensor alone at s·B_max/K (the others silent), over tr(M P), float64."""
+    s = paper_scenario(num_sensors=6, B_max=40e3, dtype=jnp.float64, signal_variance=mode)
+    state = _visited_state(s, seed=3)
+    got = tokens.sensor_tokens(env.observe(state, s), s)
+    trace = float(jnp.sum(s.M * state.P))
+    for j, share in enumerate(tokens.SHARES):
+        for k in range(s.num_sensors):
+            B = jnp.zeros((s.num_sensors,)).at[k].set(share * s.B_max / s.num_sensors)
+            removed = trace - float(jnp.sum(s.M * env.posterior_cov(B, state, s)))
+            np.testing.assert_allclose(got.sensors[k, 2 + j], removed / trace, rtol=1e-8,
+                                       atol=1e-14)  # fmt: skip
+    worths = np.asarray(got.sensors[:, 2 : 2 + len(tokens.SHARES)])
+    assert np.all(np.diff(worths, axis=1) >= -1e-12)  # more bandwidth is worth no less
+    np.testing.assert_allclose(got.context, [np.log1p(trace)], rtol=1e-12)
+    # marginal: every sensor at B_max/K, then sensor k alone moved to share·B_max/K
+    equal = jnp.full((s.num_sensors,), s.B_max / s.num_sensors)
+    at_equal = float(jnp.sum(s.M * env.posterior_cov(equal, state, s)))
+    first = 2 + 2 * len(tokens.SHARES)
+    for j, share in enumerate(tokens.MARGINAL_SHARES):
+        for k in range(s.num_sensors):
+            moved = env.posterior_cov(equal.at[k].multiply(share), state, s)
+            change = at_equal - float(jnp.sum(s.M * moved))
+            np.testing.assert_allclose(got.sensors[k, first + j], change / trace, rtol=1e-7,
+                                       atol=1e-13)  # fmt: skip
+
+
+def test_affinity_is_the_squared_correlation_of_the_readings(x64):
+    """ρ_kj = corr(c_kᵀx, c_jᵀx)² under the prior N(x̂, P): 1 for two sensors of one state
+    (K = 8 sensors on 4 states), NumPy's correlation elsewhere."""
+    s = paper_scenario(num_sensors=8, dtype=jnp.float64)
+    state = _visited_state(s, seed=5)
+    rho = np.asarray(tokens.sensor_tokens(env.observe(state, s), s).affinity)
+    Y = np.asarray(s.C @ state.P @ s.C.T)
+    corr = Y / np.sqrt(np.outer(np.diag(Y), np.diag(Y)))
+    np.testing.assert_allclose(rho, corr**2, rtol=1e-9)
+    np.testing.assert_allclose(rho[np.arange(4), np.arange(4) + 4], 1.0, rtol=1e-12)
+    assert np.all(rho[np.triu_indices(4, 1)] < 1 - 1e-6)  # distinct states: correlated less
+
+
+def _permuted(scenario, order):
+    """The same scenario with its sensors listed in `order` (C, σ_w², g, p)."""
+    return scenario.replace(C=scenario.C[order], sigma_w2=scenario.sigma_w2[order],
+                            g=scenario.g[order], p=scenario.p[order])  # fmt: skip
+
+
+def _random_actor(key, hidden=16):
+    """Token-actor weights of unit scale (the initial 0.01 output gain hides errors)."""
+    params = tokens.TokenActor(hidden).init(key, tokens.dummy_tokens())
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree.unflatten(
+        tree,
+        [
+            jax.random.normal(k, x.shape) / np.sqrt(max(x.shape[0], 1))
+            for k, x in zip(keys, leaves, strict=True)
+        ],  # fmt: skip
+    )
+
+
+def test_permuting_the_sensors_permutes_the_scores():
+    """Listing the sensors in another order (scenario and channel alike) permutes the
+    tokens and the actor's scores the same way."""
+    s = paper_scenario(num_sensors=9, B_max=45e3)
+    state = _visited_state(s, seed=1)
+    order = np.random.default_rng(0).permutation(s.num_sensors)
+    params = _random_actor(jax.random.key(2))
+    actor = tokens.TokenActor(16)
+    base = actor.apply(params, tokens.sensor_tokens(env.observe(state, s), s))
+    s_perm = _permuted(s, order)
+    perm_obs = env.observe(state.replace(h2=state.h2[order]), s_perm)
+    perm = actor.apply(params, tokens.sensor_tokens(perm_obs, s_perm))
+    assert float(jnp.std(base)) > 1e-2  # the scores differ between sensors
+    np.testing.assert_allclose(perm, base[order], rtol=1e-5, atol=1e-6)
+
+
+def test_one_set_of_weights_serves_any_number_of_sensors():
+    """The same parameters allocate for K = 1, 4, 23 (batched observations too): shares
+    on the simplex, one per sensor, and a faded sensor (|h|² = 0, read at the
+    observation's −100 dB floor) is worth nothing."""
+    params = _random_actor(jax.random.key(4))
+    for K in (1, 4, 23):
+        s = paper_scenario(num_sensors=K, B_max=5e3 * K)
+        states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.key(K), 3),
+                                                         s)[0]  # fmt: skip
+        obs = jax.vmap(env.observe, in_axes=(0, None))(states, s)
+        toks = tokens.sensor_tokens(obs, s)
+        assert toks.sensors.shape == (3, K, tokens.NUM_FEATURES)
+        shares = action_to_bandwidth(jnp.tanh(tokens.TokenActor(16).apply(params, toks)), 1.0)
+        assert shares.shape == (3, K)
+        np.testing.assert_allclose(jnp.sum(shares, axis=-1), 1.0, rtol=1e-5)
+    faded = states.replace(h2=states.h2.at[:, 0].set(0.0))
+    silent = tokens.sensor_tokens(jax.vmap(env.observe, in_axes=(0, None))(faded, s), s)
+    np.testing.assert_allclose(silent.sensors[:, 0, 2 : 2 + len(tokens.SHARES)], 0.0, atol=1e-9)
+    assert np.all(np.isfinite(np.asarray(silent.sensors)))
+
+
+def test_token_config_is_checked_and_needs_the_scenario():
+    """Normalisation is refused with the token network (naming the field), and its actor
+    is not built without the scenario it allocates in."""
+    with pytest.raises(ValueError, match=r"APGConfig.normalize_obs: must be off with network"):
+        apg.APGConfig(network="tokens")
+    with pytest.raises(ValueError, match=r"APGConfig.network: must be one of"):
+        apg.APGConfig(network="attention")
+    config = agents.make_config("apg", "tokens", total_steps=256, **TINY)
+    s = paper_scenario(num_sensors=3)
+    state = apg.init_state(jax.random.key(0), s, config)
+    with pytest.raises(ValueError, match="reads the scenario"):
+        agents.make_actor(state, config)
+    with pytest.raises(ValueError, match="not exportable"):
+        export_actor_npz(state, config, "unused.npz")
+    obs = env.reset(jax.random.key(1), s)[1]
+    want = apg.policy_action(apg.policy_params(state), obs, config, s)
+    np.testing.assert_allclose(agents.make_actor(state, config, s)(obs), want)
+
+
+@pytest.fixture(scope="module")
+def trained_at_six():
+    """A tiny-budget token APG agent at K = 6 (5 kHz per sensor)."""
+    s = paper_scenario(num_sensors=6, B_max=30e3)
+    config = agents.make_config("apg", "tokens", total_steps=40 * 256, learning_rate=3e-3,
+                                **TINY)  # fmt: skip
+    state, metrics = agents.train(jax.random.key(0), s, config, agents.FAST_COMPILE)
+    return config, state, metrics
+
+
+def test_trained_at_one_k_beats_equal_at_another(trained_at_six):
+    """Trained at K = 6 on 10240 env steps, the token actor beats the equal split at
+    K = 6 and, unchanged, at K = 12 (same budget per sensor; 300 paired episodes)."""
+    config, state, metrics = trained_at_six
+    assert np.all(np.isfinite(np.asarray(metrics["expected_cost"])))
+    key = jax.random.key(21)
+    for K in (6, 12):
+        s = paper_scenario(num_sensors=K, B_max=5e3 * K)
+        mine = evaluate(s, agents.as_scheme(state, config, "tokens"), key, 300)
+        diff = paired_difference(mine, evaluate(s, "equal", key, 300))
+        assert diff.diff_mean + diff.diff_ci95 < 0, (K, diff)
+
+
+def test_online_allocator_serves_a_token_actor_at_a_new_k(trained_at_six):
+    """The hub's online loop runs the K = 6 token actor in a K = 9 scenario: shares of
+    its B_max, one per sensor, equal to the scheme's allocation."""
+    config, state, _ = trained_at_six
+    s = paper_scenario(num_sensors=9, B_max=45e3)
+    hub = OnlineAllocator(state, config, s)
+    h2 = np.asarray(env.reset(jax.random.key(3), s)[0].h2)
+    B = hub.allocate(h2)
+    assert B.shape == (9,)
+    np.testing.assert_allclose(B.sum(), 45e3, rtol=1e-5)
+    twin = env.reset(jax.random.key(3), s)[0]
+    want = agents.as_scheme(state, config).scheme(jax.random.key(0), twin, s)
+    np.testing.assert_allclose(B, want, rtol=1e-5)
