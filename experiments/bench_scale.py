@@ -3,7 +3,8 @@ environment step, against K (model §2, §3).
 
     .venv/bin/python -m experiments.bench_scale [--quick] [--out DIR] [--envs 64]
         [--sensors 1 2 4 10 16 20 50 100] [--square 2 4 10 20]
-        [--schemes equal sensing communication greedy mpc] [--mpc-max 10]
+        [--schemes equal sensing communication greedy mpc tokens] [--mpc-max 10]
+        [--ppo-max 100]
 
 Two families of scenarios (`paper_scenario(num_sensors=K, num_states=n)`):
   - "n=4": K sensors observing the paper's 4-state plant (sensor k reads state k mod 4);
@@ -13,15 +14,20 @@ Two families of scenarios (`paper_scenario(num_sensors=K, num_states=n)`):
 For each K and scheme: the compile time and the time per env-cycle of the scheme jitted
 and vmapped over `--envs` states (best of `--repeats` calls); for the environment, the
 time per env-step of `env.step_bandwidth` (equal allocation) at 1 and `--step-envs`
-environments. `mpc` runs up to `--mpc-max` sensors (its work grows with its greedy
-starts along every sampled path). The fitted growth exponent of each series (least
-squares of log time on log K over K ≥ 4) is in the JSON and printed. Writes
+environments, with the compiled program's memory (arguments, outputs and temporaries, by
+XLA's memory analysis); "tokens" is the sensor-token actor (model §6.4, untrained: the
+same work as a trained one); "ppo" is one PPO update at the throughput setting (1024
+envs × 16 steps, 10 epochs of minibatch 4096, the paper's network; up to `--ppo-max`
+sensors), per env-step, with its memory. `mpc` runs up to `--mpc-max` sensors (its work
+grows with its greedy starts along every sampled path). The fitted growth exponent of
+each series (least squares of log time on log K over K ≥ 4) is in the JSON and printed. Writes
 bench_scale.{csv,json,png} to DIR (runs/bench_scale).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -40,7 +46,9 @@ from sc3jax.schemes.baselines import equal
 NAME = "bench_scale"
 SENSORS = (1, 2, 4, 10, 16, 20, 50, 100)
 SQUARE = (2, 4, 10, 20)
-SCHEMES = ("equal", "sensing", "communication", "greedy", "mpc")
+SCHEMES = ("equal", "sensing", "communication", "greedy", "mpc", "tokens")
+#: PPO's throughput setting (experiments/bench_ppo.py (b)): one update per timing.
+PPO_THROUGHPUT = {"num_envs": 1024, "num_steps": 16, "minibatch_size": 4096, "epochs": 10}
 QUICK = {"sensors": (1, 4, 16), "square": (4, 10), "envs": 8, "step_envs": 64}
 #: Smallest K in the fitted growth exponent (below, constant overheads dominate).
 FIT_FROM = 4
@@ -78,23 +86,57 @@ def _timed(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
     return first, best
 
 
+def _memory_mib(fn: Callable, *args: Any) -> float:
+    """MiB of arguments, outputs and temporaries of jit(fn) compiled for `args`."""
+    analysis = jax.jit(fn).lower(*args).compile().memory_analysis()
+    used = (analysis.argument_size_in_bytes + analysis.output_size_in_bytes
+            + analysis.temp_size_in_bytes)  # fmt: skip
+    return used / 2**20
+
+
+def _scheme(name: str, s: Scenario) -> Any:
+    """The scheme function of a registered name, or the (untrained) token actor."""
+    if name != "tokens":
+        return registry.bind(name).scheme
+    from sc3jax import agents
+
+    config = agents.make_config("apg", "tokens", num_envs=1, window=1, total_steps=1)
+    return agents.as_scheme(agents.get_agent("apg").init_state(jax.random.key(0), s, config),
+                            config).scheme  # fmt: skip
+
+
 def time_scheme(name: str, s: Scenario, states: env.EnvState, repeats: int) -> dict[str, float]:
     """Compile seconds and µs per env-cycle of scheme `name` vmapped over `states`."""
-    scheme = registry.bind(name).scheme
-    run = jax.jit(jax.vmap(scheme, in_axes=(None, 0, None)))
+    run = jax.jit(jax.vmap(_scheme(name, s), in_axes=(None, 0, None)))
     key = jax.random.key(1)
     first, best = _timed(lambda: run(key, states, s), repeats)
     envs = states.h2.shape[0]
     return {"compile_s": first - best, "us_per_env_cycle": best / envs * 1e6}
 
 
-def time_step(s: Scenario, envs: int, repeats: int) -> float:
-    """µs per env-step of `env.step_bandwidth` with the equal split, `envs` environments."""
+def time_step(s: Scenario, envs: int, repeats: int) -> dict[str, float]:
+    """µs per env-step of `env.step_bandwidth` with the equal split, `envs` environments,
+    and the step program's memory."""
     states = _states(s, envs)
     B = jnp.full((envs, s.num_sensors), s.B_max / s.num_sensors, s.B_max.dtype)
     keys = jax.random.split(jax.random.key(2), envs)
-    step = jax.jit(jax.vmap(lambda k, x, b: env.step_bandwidth(k, x, b, s)[0]))
-    return _timed(lambda: step(keys, states, B), repeats)[1] / envs * 1e6
+    fn = jax.vmap(lambda k, x, b: env.step_bandwidth(k, x, b, s)[0])
+    step = jax.jit(fn)
+    return {"us_per_env_cycle": _timed(lambda: step(keys, states, B), repeats)[1] / envs * 1e6,
+            "memory_mib": _memory_mib(fn, keys, states, B)}  # fmt: skip
+
+
+def time_ppo_update(s: Scenario, repeats: int) -> dict[str, float]:
+    """µs per env-step of one PPO update at the throughput setting, and its memory."""
+    from sc3jax.agents import ppo
+
+    config = ppo.PPOConfig(total_steps=16 * 1024, **PPO_THROUGHPUT)
+    state = ppo.init_state(jax.random.key(0), s, config)
+    fn = lambda st: ppo.update_step(st, s, config)[1]  # noqa: E731
+    update = jax.jit(fn)
+    first, best = _timed(lambda: update(state), repeats)
+    return {"compile_s": first - best, "us_per_env_cycle": best / config.batch_size * 1e6,
+            "memory_mib": _memory_mib(fn, state)}  # fmt: skip
 
 
 def growth_exponent(sizes: Sequence[int], times: Sequence[float]) -> float | None:
@@ -114,6 +156,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         p.add_argument("--envs", type=int, default=None, help="states per scheme call (64)")
         p.add_argument("--step-envs", type=int, default=None, help="envs of the step (4096)")
         p.add_argument("--mpc-max", type=int, default=10, help="largest K that runs mpc")
+        p.add_argument("--ppo-max", type=int, default=100,
+                       help="largest K of the PPO update series (n=4 family; 0: none)")  # fmt: skip
         p.add_argument("--repeats", type=int, default=3)
 
     args = setup.parse_args(__doc__.splitlines()[0], argv, add)
@@ -123,12 +167,20 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
             setattr(args, field, QUICK[field] if args.quick else value)
     for flag, values in (("--sensors", args.sensors), ("--square", args.square)):
         if any(not 1 <= k <= 1000 for k in values):
-            raise SystemExit(f"{flag}: sizes must be in [1, 1000], got {values}")
+            _refuse(f"{flag}: sizes must be in [1, 1000], got {values}")
     for flag, value in (("--envs", args.envs), ("--step-envs", args.step_envs),
                         ("--repeats", args.repeats)):  # fmt: skip
         if not 1 <= value <= 1_000_000:
-            raise SystemExit(f"{flag}: must be in [1, 1000000], got {value}")
+            _refuse(f"{flag}: must be in [1, 1000000], got {value}")
+    if args.ppo_max < 0:
+        _refuse(f"--ppo-max: must be >= 0, got {args.ppo_max}")
     return args
+
+
+def _refuse(message: str) -> None:
+    """Bad input: one line on stderr, exit status 2, before anything is computed."""
+    print(f"bench_scale: {message}", file=sys.stderr)
+    raise SystemExit(2)
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -143,8 +195,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             states = _states(s, args.envs)
             base = {"family": family, "sensors": K, "states": s.num_states}
             for envs in (1, args.step_envs):
-                us = time_step(s, envs, args.repeats)
-                rows.append({**base, "series": f"step@{envs}", "us_per_env_cycle": us})
+                rows.append({**base, "series": f"step@{envs}",
+                             **time_step(s, envs, args.repeats)})  # fmt: skip
+            if family == "n=4" and K <= args.ppo_max:
+                rows.append({**base, "series": "ppo", **time_ppo_update(s, args.repeats)})
+                print(_line(rows[-1]), flush=True)
             for name in args.schemes:
                 if name == "mpc" and K > args.mpc_max:
                     continue
@@ -170,13 +225,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 def _line(row: dict[str, Any]) -> str:
+    memory = f"  {row['memory_mib']:8.1f} MiB" if "memory_mib" in row else ""
     return (f"{row['family']:>4} K={row['sensors']:<4} {row['series']:<14} "
             f"{row['us_per_env_cycle']:10.1f} µs/env-cycle  "
-            f"compile {row['compile_s']:6.1f} s")  # fmt: skip
+            f"compile {row['compile_s']:6.1f} s{memory}")  # fmt: skip
 
 
 def _csv(rows: list[dict[str, Any]]) -> str:
-    fields = ("family", "sensors", "states", "series", "us_per_env_cycle", "compile_s")
+    fields = ("family", "sensors", "states", "series", "us_per_env_cycle", "compile_s",
+              "memory_mib")  # fmt: skip
     lines = [",".join(fields)]
     for r in rows:
         cells = [r.get(f, "") for f in fields]

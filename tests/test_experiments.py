@@ -253,12 +253,15 @@ def test_growth_exponent_is_the_log_log_slope_from_k4():
 @pytest.mark.slow
 def test_bench_scale_runs(tmp_path):
     payload = importlib.import_module("experiments.bench_scale").main(
-        ["--sensors", "1", "4", "8", "--square", "4", "--schemes", "equal", "greedy",
-         "--envs", "2", "--step-envs", "4", "--repeats", "1", "--out", str(tmp_path)]
+        ["--sensors", "1", "4", "8", "--square", "4", "--schemes", "equal", "greedy", "tokens",
+         "--envs", "2", "--step-envs", "4", "--repeats", "1", "--ppo-max", "4",
+         "--out", str(tmp_path)]
     )  # fmt: skip
     rows = payload["rows"]
-    assert {r["series"] for r in rows} == {"equal", "greedy", "step@1", "step@4"}
+    assert {r["series"] for r in rows} == {"equal", "greedy", "tokens", "step@1", "step@4", "ppo"}
+    assert {r["sensors"] for r in rows if r["series"] == "ppo"} == {1, 4}
     assert all(r["us_per_env_cycle"] > 0 for r in rows)
+    assert all(r["memory_mib"] > 0 for r in rows if r["series"] in ("ppo", "step@4"))
     assert payload["exponents"]["n=4/greedy"] is not None
     assert (tmp_path / "bench_scale.png").stat().st_size > 0
 
