@@ -175,19 +175,26 @@ def test_kalman_update_matches_textbook(x64, n, K):
     np.testing.assert_array_equal(P_post, np.asarray(P_post).T)
 
 
-def test_the_gain_above_the_unrolled_size_calls_no_lapack():
-    """Above MAX_UNROLLED_SENSORS the gain is `control.solve`'s loop, not LAPACK's batched
-    triangular solve, which deadlocks on jax 0.10 when two devices run it at once (a
-    K = 10 APG training on 2 devices hung in `lapack_strsm_ffi`)."""
+def test_the_gain_calls_no_lapack():
+    """At every K the gain is `control.solve`'s elimination (unrolled up to
+    MAX_UNROLLED_SENSORS, a loop above), not LAPACK's batched Cholesky and triangular
+    solve: those cost more under vmap and deadlock on jax 0.10 when two devices run them
+    at once (a K = 10 APG training on 2 devices hung in `lapack_strsm_ffi`)."""
     rng = np.random.default_rng(0)
 
-    def hlo(K):
+    def hlo(K, gain=control.kalman_gain_whitened):
         _, P, C, pi, _ = _random_problem(rng, 10, K)
-        batched = jax.vmap(control.kalman_gain_whitened, in_axes=(None, None, 0))
-        return jax.jit(batched).lower(P, C, np.tile(pi, (64, 1))).as_text()
+        batched = jax.vmap(gain, in_axes=(None, None, 0))
+        return jax.jit(batched).lower(P, C, np.tile(pi, (64, 1))).as_text().lower()
 
-    assert "lapack" not in hlo(control.MAX_UNROLLED_SENSORS + 1).lower()
-    assert "lapack" in hlo(control.MAX_UNROLLED_SENSORS).lower()  # the check can fail
+    for K in (2, control.MAX_UNROLLED_SENSORS, control.MAX_UNROLLED_SENSORS + 1):
+        assert "lapack" not in hlo(K)
+
+    def cholesky_gain(P, C, pi):  # the check can fail: LAPACK shows in the HLO text
+        Z = C @ P @ C.T * pi[:, None] + jnp.eye(C.shape[0])
+        return jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(Z), True), C @ P)
+
+    assert "lapack" in hlo(4, cholesky_gain)
 
 
 def test_kalman_update_float32_close_to_reference():

@@ -151,13 +151,10 @@ def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
     Cw = safe_sqrt(pi)[:, None] * C
     Z = Cw @ P @ Cw.T + jnp.eye(C.shape[0], dtype=P.dtype)
     # (Z^{-1} Cw P)^T = P Cw^T Z^{-1} since Z is symmetric. Z ⪰ I is SPD and well
-    # conditioned: up to MAX_UNROLLED_SENSORS a LAPACK Cholesky (exact enough and, for
-    # these tiny batched systems on CPU, faster than an LU solve); above, `solve`'s loop:
-    # jaxlib 0.10's batched LAPACK triangular solve deadlocks there on two devices.
-    if C.shape[0] > MAX_UNROLLED_SENSORS:
-        return solve(Z, Cw @ P).T, Cw
-    Kw = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(Z), True), Cw @ P).T
-    return Kw, Cw
+    # conditioned, so `solve`'s pivot-free elimination is stable; it fuses across a
+    # vmapped batch, where a batched LAPACK Cholesky and triangular solve cost more
+    # (experiments/bench_ppo.py) and, on jaxlib 0.10, deadlock on two devices at K = 10.
+    return solve(Z, Cw @ P).T, Cw
 
 
 def kalman_gain(P: Array, C: Array, pi: Array) -> Array:
