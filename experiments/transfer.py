@@ -3,16 +3,17 @@ sensors, evaluated unchanged at others, and trained at each (model §6.4).
 
     python -m experiments.transfer [--quick] [--out DIR] [--seed 0]
         [--sensors 4 10 20 50 100] [--train-at 4 10 20] [--transfer-from 10]
-        [--khz-per-sensor 5] [--episodes 1000] [--steps 400000] [--seeds 1]
-        [--greedy-max 20]
+        [--khz-per-sensor 5] [--episodes 1000] [--steps 1200000] [--seeds 1]
+        [--distill-steps 100] [--teacher greedy] [--hidden 64] [--greedy-max 20]
 
 Scenarios: K sensors observing the paper's 4-state plant (`paper_scenario(num_sensors=K)`,
 sensor k reads state k mod 4, positions uniform in the disc), with the same budget per
 sensor, B_max = `--khz-per-sensor` · K kHz (5 kHz: the K = 10 figure's 50 kHz point).
-`--seeds` token agents (`agents.make_config("apg", "tokens")`, `--steps` env steps,
-training keys from `--seed`) are trained at each K of `--train-at` and at
-`--transfer-from`. At every K of `--sensors`, on the same `--episodes` episodes
-(evaluation key `--seed` + 1): the references equal, sensing, communication and greedy
+`--seeds` token agents (`agents.make_config("apg", "tokens")`: `--distill-steps` DAgger
+steps from `--teacher`, then `--steps` env steps of the analytic gradient; training keys
+from `--seed`) are trained at each K of `--train-at` and at `--transfer-from`. At every
+K of `--sensors`, on the same `--episodes` episodes (evaluation key `--seed` + 1): the
+references equal, sensing, communication and greedy
 (greedy up to `--greedy-max` sensors: it costs ~20 ms per env-cycle at K = 50 and ~60 ms
 at K = 100 on one core, README "Time per cycle"), the agent trained at `--transfer-from`
 ("transfer", unchanged) and the agent trained at that K ("native", where one was).
@@ -31,9 +32,9 @@ from experiments import setup
 NAME = "transfer"
 REFERENCES = ("equal", "sensing", "communication", "greedy")
 FULL = {"sensors": [4, 10, 20, 50, 100], "train_at": [4, 10, 20], "transfer_from": 10,
-        "episodes": 1000, "steps": 400_000, "seeds": 1}  # fmt: skip
+        "episodes": 1000, "steps": 1_200_000, "seeds": 1, "distill_steps": 100}  # fmt: skip
 QUICK = {"sensors": [4, 8], "train_at": [8], "transfer_from": 4, "episodes": 16,
-         "steps": 2048, "seeds": 1}  # fmt: skip
+         "steps": 2048, "seeds": 1, "distill_steps": 2}  # fmt: skip
 
 
 def _parse(argv: Sequence[str] | None):
@@ -45,6 +46,9 @@ def _parse(argv: Sequence[str] | None):
         p.add_argument("--episodes", type=int, default=None)
         p.add_argument("--steps", type=int, default=None)
         p.add_argument("--seeds", type=int, default=None)
+        p.add_argument("--distill-steps", type=int, default=None)
+        p.add_argument("--teacher", default="greedy", help="DAgger teacher (a causal scheme)")
+        p.add_argument("--hidden", type=int, default=64)
         p.add_argument("--greedy-max", type=int, default=20,
                        help="largest K at which greedy is evaluated")  # fmt: skip
 
@@ -56,9 +60,11 @@ def _parse(argv: Sequence[str] | None):
     for name in ("sensors", "train_at"):
         if any(k < 1 for k in getattr(args, name)):
             setup_error(f"--{name.replace('_', '-')}: every K must be >= 1")
-    for name in ("transfer_from", "episodes", "steps", "seeds"):
-        if getattr(args, name) < (2 if name == "episodes" else 1):
-            setup_error(f"--{name.replace('_', '-')}: must be >= {2 if name == 'episodes' else 1}")
+    minimum = {"transfer_from": 1, "episodes": 2, "steps": 1, "seeds": 1, "distill_steps": 0,
+               "hidden": 1}  # fmt: skip
+    for name, low in minimum.items():
+        if getattr(args, name) < low:
+            setup_error(f"--{name.replace('_', '-')}: must be >= {low}")
     if not args.khz_per_sensor > 0:
         setup_error("--khz-per-sensor: must be > 0")
     return args
@@ -82,7 +88,8 @@ def _train(args, budget: dict[str, Any]) -> tuple[Any, dict[int, Any]]:
 
     from sc3jax import agents
 
-    config = agents.make_config("apg", "tokens", total_steps=args.steps)
+    config = agents.make_config("apg", "tokens", total_steps=args.steps, hidden=args.hidden,
+                                distill_steps=args.distill_steps, teacher=args.teacher)  # fmt: skip
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)
     trained = {}
     for K in sorted({*args.train_at, args.transfer_from}):
@@ -147,9 +154,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
     budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps,
-                              "episodes": args.episodes,
+                              "episodes": args.episodes, "distill_steps": args.distill_steps,
                               "khz_per_sensor": args.khz_per_sensor}  # fmt: skip
-    config, trained = _train(args, budget)
+    try:
+        config, trained = _train(args, budget)
+    except ValueError as error:  # the config's own checks (e.g. the teacher), one line
+        setup_error(str(error))
     rows = [row for K in args.sensors for row in _rows_at(K, args, config, trained, budget)]
     paths = setup.output_paths(out, NAME)
     setup.write_rows_csv(paths["csv"], rows)

@@ -284,7 +284,7 @@ def test_transfer_runs(tmp_path):
     references and the transferred agent at K = 3 and 5, paired verdicts written."""
     payload = importlib.import_module("experiments.transfer").main(
         ["--sensors", "3", "5", "--train-at", "--transfer-from", "3", "--episodes", "4",
-         "--steps", "1024", "--out", str(tmp_path)]
+         "--steps", "1024", "--distill-steps", "1", "--out", str(tmp_path)]
     )  # fmt: skip
     schemes = {(r["num_sensors"], r["scheme"]) for r in payload["rows"]}
     assert schemes == {
