@@ -9,6 +9,9 @@ from sc3jax.agents import networks
 from sc3jax.loop import env
 from sc3jax.loop import scenario as sc
 
+#: The networks that read the observation groups (the token network: tests/test_tokens.py).
+OBSERVATION_NETWORKS = ("three_path", "mlp")
+
 SIZES = (4, 4, 10)
 K = 4
 # Jitted (one compile each) rather than op-by-op: keeps the suite fast.
@@ -34,7 +37,7 @@ def _singular_values(W) -> np.ndarray:
     return np.linalg.svd(np.asarray(W, np.float64), compute_uv=False)
 
 
-@pytest.mark.parametrize("network", networks.NETWORKS)
+@pytest.mark.parametrize("network", OBSERVATION_NETWORKS)
 @pytest.mark.parametrize("batch", [(), (3, 5)])
 def test_output_shapes(network, batch):
     params = init_params(jax.random.key(0), network, SIZES, K)
@@ -74,7 +77,7 @@ def test_mlp_param_tree_sb3_like():
     assert p["critic"]["out"]["kernel"].shape == (64, 1)
 
 
-@pytest.mark.parametrize("network", networks.NETWORKS)
+@pytest.mark.parametrize("network", OBSERVATION_NETWORKS)
 def test_orthogonal_init_gains_and_zero_biases(network):
     params = init_params(jax.random.key(3), network, SIZES, K)
     p = params["params"]

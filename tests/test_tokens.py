@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sc3jax import agents, env, paper_scenario
-from sc3jax.agents import apg, tokens
+from sc3jax.agents import apg, networks, tokens
 from sc3jax.deploy.export import export_actor_npz
 from sc3jax.deploy.online import OnlineAllocator
 from sc3jax.evaluation.evaluate import evaluate, paired_difference
@@ -88,7 +88,7 @@ def _permuted(scenario, order):
 
 def _random_actor(key, hidden=16):
     """Token-actor weights of unit scale (the initial 0.01 output gain hides errors)."""
-    params = tokens.TokenActor(hidden).init(key, tokens.dummy_tokens())
+    params = networks.TokenActor(hidden).init(key, tokens.dummy_tokens())
     leaves, tree = jax.tree.flatten(params)
     keys = jax.random.split(key, len(leaves))
     return jax.tree.unflatten(
@@ -107,7 +107,7 @@ def test_permuting_the_sensors_permutes_the_scores():
     state = _visited_state(s, seed=1)
     order = np.random.default_rng(0).permutation(s.num_sensors)
     params = _random_actor(jax.random.key(2))
-    actor = tokens.TokenActor(16)
+    actor = networks.TokenActor(16)
     base = actor.apply(params, tokens.sensor_tokens(env.observe(state, s), s))
     s_perm = _permuted(s, order)
     perm_obs = env.observe(state.replace(h2=state.h2[order]), s_perm)
@@ -128,7 +128,7 @@ def test_one_set_of_weights_serves_any_number_of_sensors():
         obs = jax.vmap(env.observe, in_axes=(0, None))(states, s)
         toks = tokens.sensor_tokens(obs, s)
         assert toks.sensors.shape == (3, K, tokens.NUM_FEATURES)
-        shares = action_to_bandwidth(jnp.tanh(tokens.TokenActor(16).apply(params, toks)), 1.0)
+        shares = action_to_bandwidth(jnp.tanh(networks.TokenActor(16).apply(params, toks)), 1.0)
         assert shares.shape == (3, K)
         np.testing.assert_allclose(jnp.sum(shares, axis=-1), 1.0, rtol=1e-5)
     faded = states.replace(h2=states.h2.at[:, 0].set(0.0))
@@ -166,6 +166,7 @@ def trained_at_six():
     return config, state, metrics
 
 
+@pytest.mark.slow  # trains an agent (compiles the token trainer)
 def test_trained_at_one_k_beats_equal_at_another(trained_at_six):
     """Trained at K = 6 on 10240 env steps, the token actor beats the equal split at
     K = 6 and, unchanged, at K = 12 (same budget per sensor; 300 paired episodes)."""
@@ -179,6 +180,7 @@ def test_trained_at_one_k_beats_equal_at_another(trained_at_six):
         assert diff.diff_mean + diff.diff_ci95 < 0, (K, diff)
 
 
+@pytest.mark.slow  # uses the trained agent of the test above
 def test_online_allocator_serves_a_token_actor_at_a_new_k(trained_at_six):
     """The hub's online loop runs the K = 6 token actor in a K = 9 scenario: shares of
     its B_max, one per sensor, equal to the scheme's allocation."""
@@ -192,3 +194,43 @@ def test_online_allocator_serves_a_token_actor_at_a_new_k(trained_at_six):
     twin = env.reset(jax.random.key(3), s)[0]
     want = agents.as_scheme(state, config).scheme(jax.random.key(0), twin, s)
     np.testing.assert_allclose(B, want, rtol=1e-5)
+
+
+def test_ppo_token_network_is_equivariant_with_one_log_std():
+    """PPO's token actor-critic: permuting the sensors permutes the means and leaves the
+    value unchanged; one log-std parameter, broadcast to every sensor, at K = 5 and 11."""
+    s = paper_scenario(num_sensors=11, B_max=55e3)
+    state = _visited_state(s, seed=2)
+    params = networks.init_params(jax.random.key(0), "tokens", (0, 0, 0), 0, 16)
+    assert params["params"]["log_std"].shape == ()
+    order = np.random.default_rng(1).permutation(s.num_sensors)
+    s_perm = _permuted(s, order)
+
+    def run(scenario, env_state):
+        toks = tokens.sensor_tokens(env.observe(env_state, scenario), scenario)
+        return networks.apply(params, toks, "tokens", 0, 16)
+
+    mean, log_std, value = run(s, state)
+    mean_p, _, value_p = run(s_perm, state.replace(h2=state.h2[order]))
+    assert mean.shape == log_std.shape == (11,) and value.shape == ()
+    np.testing.assert_allclose(mean_p, mean[order], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(value_p, value, rtol=1e-5)
+    with pytest.raises(ValueError, match=r"PPOConfig.normalize_obs: must be off with network"):
+        agents.make_config("ppo", "tuned", network="tokens")
+
+
+@pytest.mark.slow  # compiles the PPO trainer with the token network
+def test_ppo_trains_a_token_policy_that_allocates_at_another_k():
+    """PPO (preset tokens) on a tiny budget at K = 4: finite metrics, and the same
+    weights allocate at K = 9 (shares on the simplex, a finite evaluation)."""
+    config = agents.make_config("ppo", "tokens", total_steps=4 * 512, num_steps=128,
+                                num_envs=4, minibatch_size=128, epochs=2, hidden=16)  # fmt: skip
+    state, metrics = agents.train(jax.random.key(0), paper_scenario(num_sensors=4, B_max=20e3),
+                                  config, agents.FAST_COMPILE)  # fmt: skip
+    assert np.all(np.isfinite(np.asarray(metrics["value_loss"])))
+    s9 = paper_scenario(num_sensors=9, B_max=45e3)
+    B = agents.as_scheme(state, config).scheme(jax.random.key(1), _visited_state(s9), s9)
+    assert B.shape == (9,)
+    np.testing.assert_allclose(float(jnp.sum(B)), 45e3, rtol=1e-5)
+    result = evaluate(s9, agents.as_scheme(state, config, "ppo_tokens"), jax.random.key(2), 8)
+    assert np.isfinite(result.cost_mean)

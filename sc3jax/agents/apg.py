@@ -65,11 +65,11 @@ from sc3jax.agents.core import (
     scan_records,
     scanned_train,
 )
-from sc3jax.agents.networks import HIDDEN, dummy_observation
+from sc3jax.agents.networks import HIDDEN, TokenActor, dummy_observation
 from sc3jax.agents.normalization import RunningStats
 from sc3jax.agents.offpolicy import Actor
 from sc3jax.agents.registry import AgentSpec, register_agent
-from sc3jax.agents.tokens import TokenActor, dummy_tokens, sensor_tokens
+from sc3jax.agents.tokens import dummy_tokens, sensor_tokens
 from sc3jax.loop.env import EnvState, Observation, observation_sizes, observe, reset, step_bandwidth
 from sc3jax.loop.reward import cost_floor
 from sc3jax.loop.scenario import Scenario

@@ -1,6 +1,6 @@
 """The networks of every agent (model §4, §6; paper §IV-A, Fig. 3).
 
-Two architectures, picked by `PPOConfig.network`:
+Three architectures, picked by `PPOConfig.network`:
 
 - ``"three_path"`` (the paper's, Fig. 3): one Dense(64)+tanh path per
   observation group of `env.Observation` (channel, x̂, P); concatenate;
@@ -11,7 +11,13 @@ Two architectures, picked by `PPOConfig.network`:
   concatenated, then separate actor and critic MLPs, each Dense(64)-tanh-
   Dense(64)-tanh, with the same Dense(K) / Dense(1) output layers.
 
-Both carry a state-independent log-std parameter ``log_std`` (K,) initialised
+- ``"tokens"`` (model §6.4, any K): the sensor tokens of `tokens.sensor_tokens` (not the
+  observation groups) through `token_features` (deep sets with a pooled context and
+  affinity-weighted messages), a per-token Dense(1) actor output (the Gaussian mean of
+  each sensor) and a critic Dense(64)-tanh-Dense(1) on the mean and max over tokens; its
+  ``log_std`` is one scalar shared by every sensor, so no weight depends on K.
+
+The first two carry a state-independent log-std parameter ``log_std`` (K,) initialised
 to 0 (diagonal Gaussian policy), and use SB3's orthogonal initialisation: gain
 √2 for every hidden layer (feature extractor included), 0.01 for the policy
 head, 1 for the value head, zero biases.
@@ -39,12 +45,13 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sc3jax.agents.tokens import SensorTokens, dummy_tokens
 from sc3jax.loop.env import Observation
 
 Array = jax.Array
 Params = Any
 
-NETWORKS = ("three_path", "mlp")
+NETWORKS = ("three_path", "mlp", "tokens")
 HIDDEN = 64
 HIDDEN_GAIN = math.sqrt(2.0)
 POLICY_GAIN = 0.01
@@ -187,12 +194,65 @@ class MLPActorCritic(nn.Module):
         return mean, log_std, value
 
 
+def token_features(tokens: SensorTokens, hidden: int) -> Array:
+    """Per-sensor features (..., K, h) of the token network (model §6.4): a shared
+    embedding, a pooled context and the peers' affinity-weighted messages. Call it inside
+    a compact `__call__`: its layers (embed_0, embed_1, context, output_0) belong to the
+    caller's scope."""
+    h = hidden
+    e = jnp.tanh(dense(h, HIDDEN_GAIN, name="embed_0")(tokens.sensors))
+    e = jnp.tanh(dense(h, HIDDEN_GAIN, name="embed_1")(e))  # (..., K, h)
+    pooled = jnp.concatenate([jnp.mean(e, axis=-2), jnp.max(e, axis=-2), tokens.context],
+                             axis=-1)  # fmt: skip
+    context = jnp.tanh(dense(h, HIDDEN_GAIN, name="context")(pooled))  # (..., h)
+    rho = tokens.affinity
+    # what the sensors that read (nearly) the same thing carry: their affinity-weighted
+    # mean, and the affinity-weighted max of e + 1 ∈ (0, 2) (−1: none correlated)
+    mean_of_peers = jnp.einsum("...kj,...jh->...kh", rho, e) / jnp.sum(rho, axis=-1,
+                                                                        keepdims=True)  # fmt: skip
+    max_of_peers = jnp.max(rho[..., :, :, None] ** 4 * (e[..., None, :, :] + 1), axis=-2) - 1
+    joined = jnp.concatenate(
+        [e, mean_of_peers, max_of_peers, jnp.broadcast_to(context[..., None, :], e.shape)],
+        axis=-1,
+    )
+    return jnp.tanh(dense(h, HIDDEN_GAIN, name="output_0")(joined))
+
+
+class TokenActor(nn.Module):
+    """`token_features` → one score per sensor (Dense(1), policy gain 0.01: an untrained
+    actor allocates the equal split): APG's token actor (model §6.4)."""
+
+    hidden: int = HIDDEN
+
+    @nn.compact
+    def __call__(self, tokens: SensorTokens) -> Array:
+        return dense(1, POLICY_GAIN, name="out")(token_features(tokens, self.hidden))[..., 0]
+
+
+class TokenActorCritic(nn.Module):
+    """PPO's token network: `token_features` shared by a per-sensor actor output and a
+    critic on their mean and max over sensors; one scalar log-std for every sensor."""
+
+    hidden: int = HIDDEN
+
+    @nn.compact
+    def __call__(self, tokens: SensorTokens) -> tuple[Array, Array, Array]:
+        z = token_features(tokens, self.hidden)
+        mean = dense(1, POLICY_GAIN, name="actor_out")(z)[..., 0]
+        pooled = jnp.concatenate([jnp.mean(z, axis=-2), jnp.max(z, axis=-2)], axis=-1)
+        value = MLPHead((self.hidden,), 1, VALUE_GAIN, name="critic")(pooled)[..., 0]
+        log_std = self.param("log_std", nn.initializers.zeros, ())
+        return mean, jnp.broadcast_to(log_std, mean.shape[-1:]), value
+
+
 def make_network(network: str, action_dim: int, hidden: int = HIDDEN) -> nn.Module:
-    """The Flax module for `network` in NETWORKS."""
+    """The Flax module for `network` in NETWORKS (`action_dim` is unused by "tokens")."""
     if network == "three_path":
         return ThreePathActorCritic(action_dim, hidden)
     if network == "mlp":
         return MLPActorCritic(action_dim, hidden)
+    if network == "tokens":
+        return TokenActorCritic(hidden)
     raise ValueError(f"network: must be one of {NETWORKS}, got {network!r}")
 
 
@@ -204,14 +264,21 @@ def dummy_observation(sizes: Sequence[int], dtype: Any = jnp.float32) -> Observa
 def init_params(
     key: Array, network: str, sizes: Sequence[int], action_dim: int, hidden: int = HIDDEN
 ) -> Params:
-    """Initial parameters (Flax variables pytree) for observation group sizes `sizes`."""
-    return make_network(network, action_dim, hidden).init(key, dummy_observation(sizes))
+    """Initial parameters (Flax variables pytree) for observation group sizes `sizes`
+    (the token network's do not depend on them)."""
+    dummy = dummy_tokens() if network == "tokens" else dummy_observation(sizes)
+    return make_network(network, action_dim, hidden).init(key, dummy)
 
 
 def apply(
-    params: Params, obs: Observation, network: str, action_dim: int, hidden: int = HIDDEN
+    params: Params,
+    obs: Observation | SensorTokens,
+    network: str,
+    action_dim: int,
+    hidden: int = HIDDEN,
 ) -> tuple[Array, Array, Array]:
-    """(mean (..., K), log_std (K,), value (...)) of the policy at `obs`."""
+    """(mean (..., K), log_std (K,), value (...)) of the policy at `obs` (the sensor
+    tokens for "tokens")."""
     return make_network(network, action_dim, hidden).apply(params, obs)
 
 

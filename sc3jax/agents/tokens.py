@@ -6,8 +6,8 @@ K. Here each sensor is a token of features computed from the same observation an
 scenario's constants (what the hub knows), and one permutation-equivariant network maps
 the set of tokens to one score per sensor:
 
-    tokens = sensor_tokens(obs, scenario)      # SensorTokens(sensors (K, F), context (G,))
-    scores = TokenActor(hidden).apply(params, tokens)   # (K,)
+    tokens = sensor_tokens(obs, scenario)   # SensorTokens(sensors (K, F), context, affinity)
+    scores = networks.TokenActor(hidden).apply(params, tokens)   # (K,)
 
 Sensor k's token (model §6.4): its equal-share SNR (the observation's channel entry); the
 prior predictability of its reading c_kᵀ P c_k / σ²_y,k; at bandwidths s·B_max/K for the
@@ -25,22 +25,21 @@ same rank-one form from P_eq with precision change π_k(s) − π_k(1)), which s
 redundant sensor k is given the others. Each worth enters as a fraction and on a
 signed log scale. The context is log(1 + tr(M P)).
 
-The network (deep sets with a pooled context, Zaheer et al. 2017): a shared per-token
-MLP e_k = φ(f_k); a context c = ψ(mean_k e_k, max_k e_k, g); a shared output
-z_k = ρ(e_k, c) ∈ R. Permuting the sensors permutes the scores, and the weights do not
-depend on K. The agent maps scores to shares as every allocation agent does (paper eq.
-B_k on a_k = tanh(z_k)), which is a valid action for any K.
+The networks (`networks.TokenActor` for APG, `networks.TokenActorCritic` for PPO; deep
+sets with a pooled context and affinity-weighted messages, Zaheer et al. 2017) map the
+token set to one score z_k per sensor with weights that do not depend on K; permuting
+the sensors permutes the scores. The agent maps scores to shares as every allocation
+agent does (paper eq. B_k on a_k = tanh(z_k) for APG, on the clipped Gaussian mean for
+PPO), which is a valid action for any K.
 """
 
 from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sc3jax.agents.networks import HIDDEN, HIDDEN_GAIN, POLICY_GAIN, dense
 from sc3jax.loop import channel, env
 from sc3jax.loop.env import Observation
 from sc3jax.loop.scenario import Scenario
@@ -161,36 +160,6 @@ def sensor_tokens(obs: Observation, scenario: Scenario) -> SensorTokens:
     for _ in range(obs.channel.ndim - 1):
         fn = jax.vmap(fn, in_axes=(0, None))
     return fn(obs, scenario)
-
-
-class TokenActor(nn.Module):
-    """Deep sets with a pooled context and affinity-weighted messages: one score per
-    sensor token (see the module docstring); the output layer has SB3's policy gain
-    0.01, so an untrained actor allocates the equal split."""
-
-    hidden: int = HIDDEN
-
-    @nn.compact
-    def __call__(self, tokens: SensorTokens) -> Array:
-        h = self.hidden
-        e = jnp.tanh(dense(h, HIDDEN_GAIN, name="embed_0")(tokens.sensors))
-        e = jnp.tanh(dense(h, HIDDEN_GAIN, name="embed_1")(e))  # (..., K, h)
-        pooled = jnp.concatenate([jnp.mean(e, axis=-2), jnp.max(e, axis=-2), tokens.context],
-                                 axis=-1)  # fmt: skip
-        context = jnp.tanh(dense(h, HIDDEN_GAIN, name="context")(pooled))  # (..., h)
-        rho = tokens.affinity
-        # what the sensors that read (nearly) the same thing carry: their affinity-weighted
-        # mean, and the affinity-weighted max of e + 1 ∈ (0, 2) (−1: none correlated)
-        mean_of_peers = jnp.einsum("...kj,...jh->...kh", rho, e) / jnp.sum(
-            rho, axis=-1, keepdims=True
-        )
-        max_of_peers = jnp.max(rho[..., :, :, None] ** 4 * (e[..., None, :, :] + 1), axis=-2) - 1
-        joined = jnp.concatenate(
-            [e, mean_of_peers, max_of_peers, jnp.broadcast_to(context[..., None, :], e.shape)],
-            axis=-1,
-        )
-        z = jnp.tanh(dense(h, HIDDEN_GAIN, name="output_0")(joined))
-        return dense(1, POLICY_GAIN, name="out")(z)[..., 0]
 
 
 def dummy_tokens(dtype: Any = jnp.float32, num_sensors: int = 1) -> SensorTokens:

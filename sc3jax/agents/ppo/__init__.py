@@ -20,9 +20,9 @@ def _policy_params(state: TrainState):
     return state.params, state.obs_stats
 
 
-def _policy_action(policy_params, obs, config: PPOConfig):
+def _policy_action(policy_params, obs, config: PPOConfig, scenario=None):
     params, obs_stats = policy_params
-    return policy_action(params, obs, config, obs_stats)
+    return policy_action(params, obs, config, obs_stats, scenario)
 
 
 AGENT = register_agent(
@@ -39,6 +39,7 @@ AGENT = register_agent(
         action_type=lambda config: config.action,
         traceable=TRACEABLE,
         default_preset=DEFAULT_PRESET,
+        reads_scenario=lambda config: config.network == "tokens",
     )
 )
 

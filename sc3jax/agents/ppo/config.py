@@ -21,6 +21,8 @@ ACTIONS = tuple(ACTION_MAPS)
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "tuned": {"reward": "expected", "reward_scale": 0.1, "normalize_obs": True},
+    # the sensor-token network (model §6.4, any K): tuned's reward, no normalisation
+    "tokens": {"reward": "expected", "reward_scale": 0.1, "network": "tokens"},
 }
 #: The float fields that `train_many` can trace (one compilation for a grid of values):
 #: each enters only arithmetic (losses, GAE, optimiser, reward), never Python control flow.
@@ -75,6 +77,11 @@ class PPOConfig:
         check.interval("gamma", 0.0, 1.0, closed_low=False)
         check.interval("gae_lambda", 0.0, 1.0, closed_low=True)
         check.choice("network", networks.NETWORKS)
+        check.require(
+            not (self.network == "tokens" and self.normalize_obs),
+            "normalize_obs",
+            "must be off with network 'tokens' (its features are scaled by construction)",
+        )
         check.choice("reward", REWARDS)
         check.choice("action", ACTIONS)
         check.require(

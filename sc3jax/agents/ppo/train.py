@@ -66,6 +66,7 @@ from sc3jax.agents.distributions import bernoulli_log_prob, gaussian_log_prob
 from sc3jax.agents.normalization import RunningStats
 from sc3jax.agents.ppo.config import PPOConfig
 from sc3jax.agents.ppo.losses import Batch, compute_gae, make_optimizer, ppo_loss
+from sc3jax.agents.tokens import SensorTokens, sensor_tokens
 from sc3jax.loop.env import EnvState, Observation, observation_sizes, reset
 from sc3jax.loop.reward import make_training_reward
 from sc3jax.loop.scenario import Scenario
@@ -81,6 +82,18 @@ def _maybe_normalize(
     if config.normalize_obs and stats is not None:
         return stats.normalize(obs, config.obs_clip)
     return obs
+
+
+def _policy_input(
+    stats: RunningStats | None, obs: Observation, scenario: Scenario | None, config: PPOConfig
+) -> Observation | SensorTokens:
+    """What the network reads: the (normalised) observation, or its sensor tokens in
+    `scenario` for the token network (model §6.4)."""
+    if config.network == "tokens":
+        if scenario is None:
+            raise ValueError("policy_action: the token network reads the scenario; pass scenario=")
+        return sensor_tokens(obs, scenario)
+    return _maybe_normalize(stats, obs, config)
 
 
 @struct.dataclass
@@ -99,7 +112,7 @@ class TrainState:
 
 
 class Transition(NamedTuple):
-    obs: Observation  # as the policy saw it (normalised if configured)
+    obs: Observation | SensorTokens  # as the policy saw it (normalised, or its tokens)
     action: Array  # unclipped sample
     log_prob: Array
     value: Array
@@ -114,8 +127,10 @@ class Transition(NamedTuple):
     finished_length: Array
 
 
-def _apply(params: Params, obs: Observation, config: PPOConfig) -> tuple[Array, Array, Array]:
-    K = params["params"]["log_std"].shape[-1]
+def _apply(
+    params: Params, obs: Observation | SensorTokens, config: PPOConfig
+) -> tuple[Array, Array, Array]:
+    K = params["params"]["log_std"].shape[-1] if config.network != "tokens" else 0
     return networks.apply(params, obs, config.network, K, config.hidden)
 
 
@@ -162,7 +177,7 @@ def collect_rollout(
         noise, env_keys = x
         if config.normalize_obs:
             stats = stats.update(obs)
-        pobs = _maybe_normalize(stats, obs, config)
+        pobs = _policy_input(stats, obs, scenario, config)
         mean, log_std, value = _apply(params, pobs, config)
         if scheduling:  # noise ~ U[0, 1): m_k = 1 with probability σ(ℓ_k)
             action = (noise < jax.nn.sigmoid(mean)).astype(dtype)
@@ -231,7 +246,7 @@ def update_step(
     # Values for bootstrapping, in one batched pass: the observation after the rollout,
     # and each step's pre-reset observation (used only where the episode was truncated).
     boot_obs = jax.tree.map(lambda f, o: jnp.concatenate([f, o[None]]), traj.final_obs, state.obs)
-    _, _, boot = _apply(params, _maybe_normalize(state.obs_stats, boot_obs, config), config)
+    _, _, boot = _apply(params, _policy_input(state.obs_stats, boot_obs, scenario, config), config)
     adv, ret = compute_gae(
         traj.reward,
         traj.value,
@@ -301,16 +316,18 @@ def policy_action(
     obs: Observation,
     config: PPOConfig,
     obs_stats: RunningStats | None = None,
+    scenario: Scenario | None = None,
 ) -> Array:
     """Deterministic action: the Gaussian mean μ(o) clipped to [−1, 1] (model §3.6 `drl`);
     for `action="scheduling"` the 0/1 mask `logits > 0` (the most likely schedule).
 
     `obs` may carry leading batch axes. `obs_stats` (the train state's) is required
-    when the agent was trained with `normalize_obs`, ignored otherwise.
+    when the agent was trained with `normalize_obs`, ignored otherwise; `scenario` (the
+    one it allocates in, any K) by the token network.
     """
     if config.normalize_obs and obs_stats is None:
         raise ValueError("policy_action: config.normalize_obs is set, pass the obs_stats")
-    mean, _, _ = _apply(params, _maybe_normalize(obs_stats, obs, config), config)
+    mean, _, _ = _apply(params, _policy_input(obs_stats, obs, scenario, config), config)
     if config.action == "scheduling":
         return (mean > 0).astype(mean.dtype)
     return jnp.clip(mean, -1.0, 1.0)
