@@ -17,11 +17,30 @@ from sc3jax.loop.wrappers import action_to_bandwidth
 TINY = {"num_envs": 16, "window": 16, "hidden": 16}
 
 
-def _visited_state(scenario, seed=0, cycles=3):
-    """A state after a reset and a few equal-split cycles (P away from P1)."""
+@jax.jit
+def _tokens_of(state, scenario):
+    """The tokens of a state's observation (jitted: op-by-op dispatch is slow), batched
+    states too."""
+    observe = env.observe
+    for _ in range(state.h2.ndim - 1):
+        observe = jax.vmap(observe, in_axes=(0, None))
+    return tokens.sensor_tokens(observe(state, scenario), scenario)
+
+
+_posterior = jax.jit(env.posterior_cov)
+
+
+@jax.jit
+def _scores(params, toks):
+    return networks.TokenActor(16).apply(params, toks)
+
+
+@jax.jit
+def _visited_state(scenario, seed=0):
+    """A state after a reset and three equal-split cycles (P away from P1)."""
     key = jax.random.key(seed)
     state, _ = env.reset(key, scenario)
-    for k in jax.random.split(key, cycles):
+    for k in jax.random.split(key, 3):
         B = jnp.full((scenario.num_sensors,), scenario.B_max / scenario.num_sensors)
         state = env.step_bandwidth(k, state, B, scenario)[0]
     return state
@@ -44,12 +63,12 @@ def test_worth_is_the_cost_one_sensor_alone_removes(x64, mode):
     that sensor alone at s·B_max/K (the others silent), over tr(M P), float64."""
     s = paper_scenario(num_sensors=6, B_max=40e3, dtype=jnp.float64, signal_variance=mode)
     state = _visited_state(s, seed=3)
-    got = tokens.sensor_tokens(env.observe(state, s), s)
+    got = _tokens_of(state, s)
     trace = float(jnp.sum(s.M * state.P))
     for j, share in enumerate(tokens.SHARES):
         for k in range(s.num_sensors):
             B = jnp.zeros((s.num_sensors,)).at[k].set(share * s.B_max / s.num_sensors)
-            removed = trace - float(jnp.sum(s.M * env.posterior_cov(B, state, s)))
+            removed = trace - float(jnp.sum(s.M * _posterior(B, state, s)))
             np.testing.assert_allclose(got.sensors[k, 2 + j], removed / trace, rtol=1e-8,
                                        atol=1e-14)  # fmt: skip
     worths = np.asarray(got.sensors[:, 2 : 2 + len(tokens.SHARES)])
@@ -57,11 +76,11 @@ def test_worth_is_the_cost_one_sensor_alone_removes(x64, mode):
     np.testing.assert_allclose(got.context, [np.log1p(trace)], rtol=1e-12)
     # marginal: every sensor at B_max/K, then sensor k alone moved to share·B_max/K
     equal = jnp.full((s.num_sensors,), s.B_max / s.num_sensors)
-    at_equal = float(jnp.sum(s.M * env.posterior_cov(equal, state, s)))
+    at_equal = float(jnp.sum(s.M * _posterior(equal, state, s)))
     first = 2 + 2 * len(tokens.SHARES)
     for j, share in enumerate(tokens.MARGINAL_SHARES):
         for k in range(s.num_sensors):
-            moved = env.posterior_cov(equal.at[k].multiply(share), state, s)
+            moved = _posterior(equal.at[k].multiply(share), state, s)
             change = at_equal - float(jnp.sum(s.M * moved))
             np.testing.assert_allclose(got.sensors[k, first + j], change / trace, rtol=1e-7,
                                        atol=1e-13)  # fmt: skip
@@ -72,7 +91,7 @@ def test_affinity_is_the_squared_correlation_of_the_readings(x64):
     (K = 8 sensors on 4 states), NumPy's correlation elsewhere."""
     s = paper_scenario(num_sensors=8, dtype=jnp.float64)
     state = _visited_state(s, seed=5)
-    rho = np.asarray(tokens.sensor_tokens(env.observe(state, s), s).affinity)
+    rho = np.asarray(_tokens_of(state, s).affinity)
     Y = np.asarray(s.C @ state.P @ s.C.T)
     corr = Y / np.sqrt(np.outer(np.diag(Y), np.diag(Y)))
     np.testing.assert_allclose(rho, corr**2, rtol=1e-9)
@@ -86,9 +105,10 @@ def _permuted(scenario, order):
                             g=scenario.g[order], p=scenario.p[order])  # fmt: skip
 
 
-def _random_actor(key, hidden=16):
+@jax.jit
+def _random_actor(key):
     """Token-actor weights of unit scale (the initial 0.01 output gain hides errors)."""
-    params = networks.TokenActor(hidden).init(key, tokens.dummy_tokens())
+    params = networks.TokenActor(16).init(key, tokens.dummy_tokens())
     leaves, tree = jax.tree.flatten(params)
     keys = jax.random.split(key, len(leaves))
     return jax.tree.unflatten(
@@ -107,11 +127,8 @@ def test_permuting_the_sensors_permutes_the_scores():
     state = _visited_state(s, seed=1)
     order = np.random.default_rng(0).permutation(s.num_sensors)
     params = _random_actor(jax.random.key(2))
-    actor = networks.TokenActor(16)
-    base = actor.apply(params, tokens.sensor_tokens(env.observe(state, s), s))
-    s_perm = _permuted(s, order)
-    perm_obs = env.observe(state.replace(h2=state.h2[order]), s_perm)
-    perm = actor.apply(params, tokens.sensor_tokens(perm_obs, s_perm))
+    base = _scores(params, _tokens_of(state, s))
+    perm = _scores(params, _tokens_of(state.replace(h2=state.h2[order]), _permuted(s, order)))
     assert float(jnp.std(base)) > 1e-2  # the scores differ between sensors
     np.testing.assert_allclose(perm, base[order], rtol=1e-5, atol=1e-6)
 
@@ -125,14 +142,13 @@ def test_one_set_of_weights_serves_any_number_of_sensors():
         s = paper_scenario(num_sensors=K, B_max=5e3 * K)
         states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.key(K), 3),
                                                          s)[0]  # fmt: skip
-        obs = jax.vmap(env.observe, in_axes=(0, None))(states, s)
-        toks = tokens.sensor_tokens(obs, s)
+        toks = _tokens_of(states, s)
         assert toks.sensors.shape == (3, K, tokens.NUM_FEATURES)
-        shares = action_to_bandwidth(jnp.tanh(networks.TokenActor(16).apply(params, toks)), 1.0)
+        shares = action_to_bandwidth(jnp.tanh(_scores(params, toks)), 1.0)
         assert shares.shape == (3, K)
         np.testing.assert_allclose(jnp.sum(shares, axis=-1), 1.0, rtol=1e-5)
     faded = states.replace(h2=states.h2.at[:, 0].set(0.0))
-    silent = tokens.sensor_tokens(jax.vmap(env.observe, in_axes=(0, None))(faded, s), s)
+    silent = _tokens_of(faded, s)
     np.testing.assert_allclose(silent.sensors[:, 0, 2 : 2 + len(tokens.SHARES)], 0.0, atol=1e-9)
     assert np.all(np.isfinite(np.asarray(silent.sensors)))
 
@@ -207,8 +223,7 @@ def test_ppo_token_network_is_equivariant_with_one_log_std():
     s_perm = _permuted(s, order)
 
     def run(scenario, env_state):
-        toks = tokens.sensor_tokens(env.observe(env_state, scenario), scenario)
-        return networks.apply(params, toks, "tokens", 0, 16)
+        return networks.apply(params, _tokens_of(env_state, scenario), "tokens", 0, 16)
 
     mean, log_std, value = run(s, state)
     mean_p, _, value_p = run(s_perm, state.replace(h2=state.h2[order]))
