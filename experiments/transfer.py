@@ -149,8 +149,8 @@ def _rows_at(K: int, args, config, trained: dict[int, Any], budget: dict) -> lis
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    setup.configure_cpu()  # one device per core: `train_many` shards the seeds over them
     args = _parse(argv)
+    setup.configure_cpu(sharded=args.seeds > 1)  # `train_many` shards several seeds
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
     budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps,

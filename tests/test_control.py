@@ -296,3 +296,17 @@ def test_covariance_stays_psd_float32_unstable_system(random_C):
     # the prior always contains V (PSD posterior + V): its smallest eigenvalue is ≥ λmin(V)
     eig_prior = np.linalg.eigvalsh(np.asarray(P_priors, np.float64)).min(axis=-1)
     assert np.all(eig_prior >= np.linalg.eigvalsh(scenario.V1).min() * (1 - 1e-3))
+
+
+@pytest.mark.parametrize("rank", [4, 2, 0])
+def test_psd_factor_reproduces_a_psd_matrix_of_any_rank(x64, rank):
+    """L Lᵀ = A for a PSD A of full, low and zero rank (float64); L is lower triangular
+    and the program calls no LAPACK (it runs where batched LAPACK deadlocks)."""
+    rng = np.random.default_rng(rank)
+    H = rng.normal(size=(rank, 4))
+    A = jnp.asarray(H.T @ H)
+    L = np.asarray(control.psd_factor(A))
+    np.testing.assert_allclose(L @ L.T, A, atol=1e-12 * max(1.0, float(np.abs(A).max())))
+    np.testing.assert_array_equal(L, np.tril(L))
+    hlo = jax.jit(jax.vmap(control.psd_factor)).lower(jnp.tile(A, (8, 1, 1))).as_text()
+    assert "lapack" not in hlo.lower()

@@ -136,6 +136,33 @@ def _gauss_jordan(A: Array, rhs: Array) -> Array:
     return M[:, K:]
 
 
+def psd_factor(A: Array) -> Array:
+    """A lower-triangular L with L Lᵀ = A for a symmetric PSD A (n, n), singular ones too.
+
+    Pivot-free Cholesky in an n-step `fori_loop`; a pivot at or below rounding
+    (n·ε·max diag A) zeroes its column, which is exact for a PSD matrix of lower rank up
+    to that rounding. Jittable and LAPACK-free: jaxlib 0.10's batched LAPACK (eigh,
+    Cholesky, triangular solves) deadlocks on CPU when two devices run it at once, as a
+    seed-sharded DAgger step with greedy's n×n form did at K = 10.
+    """
+    n = A.shape[0]
+    eye = jnp.eye(n, dtype=A.dtype)
+    rows = jnp.arange(n)
+    tol = n * jnp.finfo(A.dtype).eps * jnp.max(jnp.abs(jnp.diagonal(A)))
+
+    def column(j: Array, L: Array) -> Array:
+        mask = eye[j]
+        row_j = jnp.sum(mask[:, None] * L, axis=0)  # L[j], zero from column j on
+        residual = jnp.sum(A * mask[None, :], axis=1) - L @ row_j  # A[:, j] − L L[j]ᵀ
+        pivot = jnp.sum(mask * residual)
+        ok = pivot > tol
+        root = jnp.sqrt(jnp.where(ok, pivot, 1.0))
+        col = jnp.where((rows >= j) & ok, residual / root, 0.0)
+        return L + col[:, None] * mask[None, :]
+
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(A))
+
+
 def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
     """Kalman quantities in the precision-weighted form that is safe at π_k = 0.
 

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sc3jax.loop import channel, env
-from sc3jax.loop.control import MAX_UNROLLED_SENSORS, solve
+from sc3jax.loop.control import MAX_UNROLLED_SENSORS, psd_factor, solve
 from sc3jax.loop.env import EnvState
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes import planning
@@ -156,7 +156,7 @@ def _sensor_form(P: Array, scenario: Scenario) -> CostAndGrad:
 
 def _state_form(P: Array, scenario: Scenario) -> CostAndGrad:
     """π (n, K) -> (tr(M P_t), its gradient in π or None) with n×n quantities: with a square
-    root P = L L^T (from the eigendecomposition, so a singular P is fine), F = C L (rows
+    root P = L L^T (`control.psd_factor`, so a singular P is fine), F = C L (rows
     f_k = L^T c_k), N = L^T M L and S = I + F^T Π F (⪰ I),
 
         P_t = L S^{-1} L^T,  tr(M P_t) = tr(S^{-1} N),
@@ -165,8 +165,7 @@ def _state_form(P: Array, scenario: Scenario) -> CostAndGrad:
     (Woodbury; exact at π_k = 0). S is solved by `control.solve` (pivot-free: S ⪰ I).
     """
     s = scenario
-    w, U = jnp.linalg.eigh(P)
-    L = U * jnp.sqrt(jnp.maximum(w, 0.0))
+    L = psd_factor(P)
     F = s.C @ L
     N = L.T @ s.M @ L
     eye = jnp.eye(s.num_states, dtype=P.dtype)
