@@ -243,17 +243,19 @@ def _csv(rows: list[dict[str, Any]]) -> str:
 
 def _figure(rows: list[dict[str, Any]], path: Any) -> None:
     fig, axes = plotting.new_figure(plotting.TWO_PANELS, ncols=2)
+    names = sorted({r["series"] for r in rows})
+    colours = {name: f"C{i % 10}" for i, name in enumerate(names)}  # one per series
     for ax, family in zip(axes, ("n=4", "K=n"), strict=True):
-        for series in sorted({r["series"] for r in rows}):
+        for series in names:
             sel = [r for r in rows if r["family"] == family and r["series"] == series]
             if sel:
                 ax.loglog([r["sensors"] for r in sel], [r["us_per_env_cycle"] for r in sel],
-                          "o-", label=series)  # fmt: skip
+                          "o-", label=series, color=colours[series])  # fmt: skip
         ax.set_ylabel("µs per env-cycle")
         ax.set_xlabel("sensors K")
         ax.set_title("K sensors, 4-state plant" if family == "n=4" else "K sensors, K states")
         ax.grid(True, which="both", alpha=0.3)
-    axes[1].legend(fontsize=8)
+    axes[0].legend(fontsize=8, ncol=2)
     plotting.save(fig, path)
 
 
