@@ -81,7 +81,7 @@ Array = jax.Array
 Params = Any
 
 #: Actor networks: the paper's three-path trunk (`offpolicy.Actor`, fixed K) or the
-#: sensor-token network (`tokens.TokenActor`, any K; its features are scaled by
+#: sensor-token network (`networks.TokenActor`, any K; its features are scaled by
 #: construction, so it takes no observation normalisation).
 NETWORKS = ("three_path", "tokens")
 #: Named configurations: "default" is the class defaults (`sc3jax train`'s agent);
@@ -129,11 +129,7 @@ class APGConfig:
             )
         check.bools(("normalize_obs",))
         check.choice("network", NETWORKS)
-        check.require(
-            not (self.network == "tokens" and self.normalize_obs),
-            "normalize_obs",
-            "must be off with network 'tokens' (its features are scaled by construction)",
-        )
+        check.unnormalised_tokens()
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
         check.require(
             self.total_steps >= self.batch_size,

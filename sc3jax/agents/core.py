@@ -91,6 +91,13 @@ class ConfigChecker:
         choices = tuple(choices)
         self.require(getattr(self.config, name) in choices, name, f"must be one of {choices}")
 
+    def unnormalised_tokens(self) -> None:
+        """The sensor-token network (model §6.4) takes no observation normalisation."""
+        tokens = self.config.network == "tokens"
+        self.require(not (tokens and self.config.normalize_obs), "normalize_obs",
+                     "must be off with network 'tokens' (its features are scaled by "
+                     "construction)")  # fmt: skip
+
 
 # --------------------------------------------------------------------------- small pieces
 

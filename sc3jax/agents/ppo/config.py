@@ -77,11 +77,7 @@ class PPOConfig:
         check.interval("gamma", 0.0, 1.0, closed_low=False)
         check.interval("gae_lambda", 0.0, 1.0, closed_low=True)
         check.choice("network", networks.NETWORKS)
-        check.require(
-            not (self.network == "tokens" and self.normalize_obs),
-            "normalize_obs",
-            "must be off with network 'tokens' (its features are scaled by construction)",
-        )
+        check.unnormalised_tokens()
         check.choice("reward", REWARDS)
         check.choice("action", ACTIONS)
         check.require(
