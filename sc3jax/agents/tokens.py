@@ -40,7 +40,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from sc3jax.loop import channel, env
+from sc3jax.loop import env
 from sc3jax.loop.env import Observation
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes import planning
@@ -89,12 +89,8 @@ def channel_from_observation(snr_scaled: Array, scenario: Scenario) -> Array:
 
 def _precision(share: float, h2: Array, signal_var: Array, scenario: Scenario) -> Array:
     """π_k (K,) of every sensor at bandwidth share·B_max/K (model §1.3–1.4)."""
-    s = scenario
-    B = jnp.full_like(h2, share) * s.B_max / s.num_sensors
-    D = channel.throughput_bits(channel.fbl_rate(B, h2, s.p, s.N0, s.T, s.eps), s.T)
-    return channel.total_noise_precision(
-        channel.distortion_precision(D, s.rho, signal_var), s.sigma_w2
-    )
+    B = jnp.full_like(h2, share) * scenario.B_max / scenario.num_sensors
+    return env.rate_precision(B, h2, signal_var, scenario)[1]
 
 
 def _signed_log(x: Array) -> Array:
@@ -112,19 +108,20 @@ def _tokens_one(obs: Observation, scenario: Scenario) -> SensorTokens:
     trace_MP = jnp.maximum(jnp.sum(s.M * P), tiny)  # tr(M P), M and P symmetric
     pi = {share: _precision(share, h2, signal_var, s) for share in {*SHARES, *MARGINAL_SHARES}}
 
-    def rank_one(P_base: Array, delta_pi: Array) -> Array:
-        """tr(M P_base) − tr(M P') / tr(M P) of changing each sensor's precision alone by
-        delta_pi (K,): P' = P_base − Δπ P_base c cᵀ P_base / (1 + Δπ cᵀ P_base c)."""
+    def rank_one(P_base: Array, delta_pis: list[Array]) -> Array:
+        """(tr(M P_base) − tr(M P')) / tr(M P) (K, len(delta_pis)) of changing each sensor's
+        precision alone by each Δπ (K,): P' = P_base − Δπ P_base c cᵀ P_base / (1 + Δπ b),
+        with b = cᵀ P_base c and a = cᵀ P_base M P_base c computed once per base."""
         b = jnp.einsum("kn,nm,km->k", s.C, P_base, s.C)
         a = jnp.einsum("kn,nm,km->k", s.C, P_base @ s.M @ P_base, s.C)
+        dp = jnp.stack(delta_pis, axis=-1)
         # 1 + Δπ b ≥ 1/(1 + π cᵀP₋ₖc) > 0; floored where rounding could reach 0
-        return delta_pi * a / jnp.maximum(1.0 + delta_pi * b, WORTH_FLOOR) / trace_MP
+        return dp * a[:, None] / jnp.maximum(1.0 + dp * b[:, None], WORTH_FLOOR) / trace_MP
 
-    alone = jnp.stack([rank_one(P, pi[share]) for share in SHARES], axis=-1)
+    alone = rank_one(P, [pi[share] for share in SHARES])
     # every sensor at its equal share, then one sensor moved to share·B_max/K
     P_equal = planning.posterior(P, obs.xhat, h2, jnp.full_like(h2, s.B_max / s.num_sensors), s)
-    moved = jnp.stack([rank_one(P_equal, pi[share] - pi[1.0])
-                       for share in MARGINAL_SHARES], axis=-1)  # fmt: skip
+    moved = rank_one(P_equal, [pi[share] - pi[1.0] for share in MARGINAL_SHARES])
     predictability = jnp.einsum("kn,nm,km->k", s.C, P, s.C) / jnp.maximum(signal_var, tiny)
     sensors = jnp.concatenate(
         [obs.channel[:, None], predictability[:, None], alone, _signed_log(alone), moved,

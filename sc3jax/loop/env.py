@@ -121,9 +121,17 @@ def reset(key: Array, scenario: Scenario) -> tuple[EnvState, Observation]:
 
 def link_precision(B: Array, state: EnvState, scenario: Scenario) -> tuple[Array, Array]:
     """Throughput D_k (bits) and total-noise precision π_k for bandwidths B (model §1.3–1.4)."""
+    return rate_precision(B, state.h2, signal_variance(state.xhat, state.P, scenario), scenario)
+
+
+def rate_precision(
+    B: Array, h2: Array, signal_var: Array, scenario: Scenario
+) -> tuple[Array, Array]:
+    """D_k (bits) and π_k for bandwidths B on channel h2 with signal variances σ²_y,k: the
+    finite-blocklength rate, the distortion and the sensing noise (model §1.3–1.4)."""
     s = scenario
-    D = channel.throughput_bits(channel.fbl_rate(B, state.h2, s.p, s.N0, s.T, s.eps), s.T)
-    lam = channel.distortion_precision(D, s.rho, signal_variance(state.xhat, state.P, s))
+    D = channel.throughput_bits(channel.fbl_rate(B, h2, s.p, s.N0, s.T, s.eps), s.T)
+    lam = channel.distortion_precision(D, s.rho, signal_var)
     return D, channel.total_noise_precision(lam, s.sigma_w2)
 
 

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sc3jax.loop import channel, control, env
+from sc3jax.loop import control, env
 from sc3jax.loop.control import solve
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes.rates import MAX_ENUMERATED_SENSORS, all_subsets
@@ -39,9 +39,7 @@ DESCENT_STEP_UP, DESCENT_STEP_DOWN = 1.5, 0.5
 def posterior(P: Array, xhat: Array, h2: Array, B: Array, scenario: Scenario) -> Array:
     """P_t after allocating B (K,) on the channel h2 with the prior (x̂, P) (model §1.6)."""
     s = scenario
-    D = channel.throughput_bits(channel.fbl_rate(B, h2, s.p, s.N0, s.T, s.eps), s.T)
-    lam = channel.distortion_precision(D, s.rho, env.signal_variance(xhat, P, s))
-    pi = channel.total_noise_precision(lam, s.sigma_w2)
+    _, pi = env.rate_precision(B, h2, env.signal_variance(xhat, P, s), s)
     CP = matmul(s.C, P)
     eye = jnp.eye(s.num_sensors, dtype=P.dtype)
     gain = solve(eye + pi[:, None] * matmul(CP, s.C.T), pi[:, None] * CP)
