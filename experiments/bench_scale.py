@@ -86,12 +86,16 @@ def _timed(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
     return first, best
 
 
-def _memory_mib(fn: Callable, *args: Any) -> float:
-    """MiB of arguments, outputs and temporaries of jit(fn) compiled for `args`."""
-    analysis = jax.jit(fn).lower(*args).compile().memory_analysis()
+def _compiled(fn: Callable, *args: Any) -> tuple[Any, float, float]:
+    """jit(fn) compiled once for `args`: (the executable, compile seconds, MiB of its
+    arguments, outputs and temporaries by XLA's memory analysis)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    seconds = time.perf_counter() - t0
+    analysis = compiled.memory_analysis()
     used = (analysis.argument_size_in_bytes + analysis.output_size_in_bytes
             + analysis.temp_size_in_bytes)  # fmt: skip
-    return used / 2**20
+    return compiled, seconds, used / 2**20
 
 
 def _scheme(name: str, s: Scenario) -> Any:
@@ -121,9 +125,9 @@ def time_step(s: Scenario, envs: int, repeats: int) -> dict[str, float]:
     B = jnp.full((envs, s.num_sensors), s.B_max / s.num_sensors, s.B_max.dtype)
     keys = jax.random.split(jax.random.key(2), envs)
     fn = jax.vmap(lambda k, x, b: env.step_bandwidth(k, x, b, s)[0])
-    step = jax.jit(fn)
+    step, _, memory = _compiled(fn, keys, states, B)
     return {"us_per_env_cycle": _timed(lambda: step(keys, states, B), repeats)[1] / envs * 1e6,
-            "memory_mib": _memory_mib(fn, keys, states, B)}  # fmt: skip
+            "memory_mib": memory}  # fmt: skip
 
 
 def time_ppo_update(s: Scenario, repeats: int) -> dict[str, float]:
@@ -132,11 +136,10 @@ def time_ppo_update(s: Scenario, repeats: int) -> dict[str, float]:
 
     config = ppo.PPOConfig(total_steps=16 * 1024, **PPO_THROUGHPUT)
     state = ppo.init_state(jax.random.key(0), s, config)
-    fn = lambda st: ppo.update_step(st, s, config)[1]  # noqa: E731
-    update = jax.jit(fn)
-    first, best = _timed(lambda: update(state), repeats)
-    return {"compile_s": first - best, "us_per_env_cycle": best / config.batch_size * 1e6,
-            "memory_mib": _memory_mib(fn, state)}  # fmt: skip
+    update, compile_s, memory = _compiled(lambda st: ppo.update_step(st, s, config)[1], state)
+    best = _timed(lambda: update(state), repeats)[1]
+    return {"compile_s": compile_s, "us_per_env_cycle": best / config.batch_size * 1e6,
+            "memory_mib": memory}  # fmt: skip
 
 
 def growth_exponent(sizes: Sequence[int], times: Sequence[float]) -> float | None:
