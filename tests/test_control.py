@@ -259,15 +259,17 @@ def test_all_sensors_silent_leaves_prior_unchanged():
     np.testing.assert_allclose(P_post, args[1], rtol=1e-6)
 
 
+@pytest.mark.parametrize("K", [4, 12])  # 12 > n: the information form
 @pytest.mark.parametrize("random_C", [False, True])
-def test_covariance_stays_psd_float32_unstable_system(random_C):
+def test_covariance_stays_psd_float32_unstable_system(random_C, K):
     """1000 float32 update/predict cycles of Φ2 = 1.5 I with precisions 0, O(1), 1e8."""
-    n = K = 4
+    n = 4
     Phi = jnp.asarray(scenario.PHI2, jnp.float32)
     Gamma = jnp.asarray(scenario.GAMMA1, jnp.float32)
     V = jnp.asarray(scenario.V1, jnp.float32)
     rng = np.random.default_rng(1 if random_C else 0)
-    C = jnp.asarray(rng.standard_normal((K, n)) if random_C else np.eye(n), jnp.float32)
+    C_fixed = np.eye(n)[np.arange(K) % n]  # sensor k reads state k mod n
+    C = jnp.asarray(rng.standard_normal((K, n)) if random_C else C_fixed, jnp.float32)
     steps = 1000
     kind = rng.choice(3, size=(steps, K), p=[0.3, 0.4, 0.3])
     pi = np.where(kind == 0, 0.0, np.where(kind == 1, rng.lognormal(0, 2, (steps, K)), 1e8))
@@ -296,6 +298,27 @@ def test_covariance_stays_psd_float32_unstable_system(random_C):
     # the prior always contains V (PSD posterior + V): its smallest eigenvalue is ≥ λmin(V)
     eig_prior = np.linalg.eigvalsh(np.asarray(P_priors, np.float64)).min(axis=-1)
     assert np.all(eig_prior >= np.linalg.eigvalsh(scenario.V1).min() * (1 - 1e-3))
+
+
+@pytest.mark.parametrize("K", [5, 40])
+def test_information_form_equals_the_innovation_form(x64, K):
+    """Above n sensors the filter's n×n information form gives the K×K innovation form's
+    P_t, gain and x̂_t (float64), silent sensors included, on a singular prior too."""
+    rng = np.random.default_rng(K)
+    xhat, P, C, pi, y = _random_problem(rng, 4, K)
+    pi[::3] = 0.0
+    assert control.use_information_form(jnp.asarray(C))
+    H = rng.standard_normal((2, 4))
+    for prior in (P, H.T @ H):  # full rank, rank 2
+        innovation_w = np.sqrt(pi) * (y - C @ xhat)
+        args = [jnp.asarray(a) for a in (xhat, prior, C, pi, innovation_w)]
+        x_post, P_post = control.kalman_update(*args)
+        Kw, Cw = control.kalman_gain_whitened(*args[1:4])
+        P_ref = control._joseph(args[1], Kw, Cw)
+        scale = np.abs(prior).max()
+        np.testing.assert_allclose(P_post, P_ref, atol=1e-11 * scale)
+        np.testing.assert_allclose(x_post, xhat + Kw @ innovation_w, atol=1e-10)
+        np.testing.assert_allclose(control.posterior_covariance(*args[1:4]), P_post)
 
 
 @pytest.mark.parametrize("rank", [4, 2, 0])

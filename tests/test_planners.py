@@ -59,33 +59,46 @@ def test_posterior_matches_the_filter_and_is_finite_for_silent_sensors(x64):
     np.testing.assert_allclose(none, states.P, rtol=1e-12)
 
 
+def _joseph_posterior(B, state, s):
+    """The innovation form's P_t (K×K gain, Joseph form) at any K: the reference."""
+    _, pi = env.link_precision(B, state, s)
+    return control._joseph(state.P, *control.kalman_gain_whitened(state.P, s.C, pi))
+
+
 @pytest.mark.slow  # float64 compilation of the n x n form and its gradient
-def test_posterior_above_the_unrolled_size_matches_the_filter_and_its_gradient(x64):
-    s = paper_scenario(system="k10", B_max=75e3)
+@pytest.mark.parametrize("size", ["k10", "K12"])  # K×K loop; n×n information form
+def test_posterior_above_the_unrolled_size_matches_the_filter_and_its_gradient(x64, size):
+    if size == "k10":
+        s = paper_scenario(system="k10", B_max=75e3)
+    else:
+        s = paper_scenario(num_sensors=12, B_max=120e3)
     assert s.num_sensors > control.MAX_UNROLLED_SENSORS  # the Gauss–Jordan loop
+    assert control.use_information_form(s.C) == (size == "K12")
+    K = s.num_sensors
     states = _states(jax.random.PRNGKey(8), s, 6)
-    B = jax.random.dirichlet(jax.random.PRNGKey(9), jnp.ones(10), (6,)) * s.B_max
+    B = jax.random.dirichlet(jax.random.PRNGKey(9), jnp.ones(K), (6,)) * s.B_max
     B = B.at[:3, :4].set(0.0)
     got = jax.vmap(lambda st, b: planning.posterior(st.P, st.xhat, st.h2, b, s))(states, B)
-    want = jax.vmap(lambda st, b: env.posterior_cov(b, st, s))(states, B)
+    want = jax.vmap(lambda st, b: _joseph_posterior(b, st, s))(states, B)
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
     state = jax.tree.map(lambda a: a[0], states)
 
     def f(b):
         return planning.expected_cost(planning.posterior(state.P, state.xhat, state.h2, b, s), s)
 
-    direction = jax.random.normal(jax.random.PRNGKey(10), (10,), jnp.float64)
+    direction = jax.random.normal(jax.random.PRNGKey(10), (K,), jnp.float64)
     h = 1e-3 * float(s.B_max) / 10
     fd = (f(B[4] + h * direction) - f(B[4] - h * direction)) / (2 * h)
     np.testing.assert_allclose(jnp.sum(jax.grad(f)(B[4]) * direction), fd, rtol=1e-5)
 
 
 @pytest.mark.slow  # float64 gradient of a 6-cycle sequence cost
-def test_sequence_cost_gradient_matches_finite_differences(x64):
-    s = paper_scenario(B_max=40e3, horizon=6)
+@pytest.mark.parametrize("K", [4, 9])  # 9 > n: through the information form's factors
+def test_sequence_cost_gradient_matches_finite_differences(x64, K):
+    s = paper_scenario(num_sensors=K, B_max=10e3 * K, horizon=6)
     key = jax.random.PRNGKey(2)
-    h2 = s.g * jax.random.exponential(key, (6, 4), jnp.float64)
-    W = jax.random.dirichlet(jax.random.PRNGKey(3), jnp.ones(4), (6,))
+    h2 = s.g * jax.random.exponential(key, (6, K), jnp.float64)
+    W = jax.random.dirichlet(jax.random.PRNGKey(3), jnp.ones(K), (6,))
     peaks = jax.vmap(lambda h: schemes.rates.peak_bandwidth(h, s))(h2)
 
     def f(W):

@@ -160,7 +160,61 @@ def psd_factor(A: Array) -> Array:
         col = jnp.where((rows >= j) & ok, residual / root, 0.0)
         return L + col[:, None] * mask[None, :]
 
-    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(A))
+    # unrolled for small n: the loop's per-iteration overhead dominates a 4×4 factor
+    unroll = n <= MAX_UNROLLED_SENSORS
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(A), unroll=unroll)
+
+
+def information_posterior(P: Array, C: Array, pi: Array) -> Array:
+    """P_t = (P⁻¹ + Cᵀ Π C)⁻¹ with n×n work, for K > n sensors (model §1.6).
+
+    Square-root information form: with P = L Lᵀ (`psd_factor`, so a singular P is fine)
+    and the QR factor R of the stacked (n + K) × n matrix [I; Π½ C L] (`_householder_r`,
+    so RᵀR = I + Lᵀ Cᵀ Π C L ⪰ I and |R_jj| ≥ 1),
+
+        P_t = L S⁻¹ Lᵀ = (R⁻ᵀ Lᵀ)ᵀ (R⁻ᵀ Lᵀ),
+
+    PSD by construction; K n² + O(n³) work against the innovation form's K³. R comes from
+    orthogonal reflections, not from factoring S = RᵀR: at a precision of 1e8 on a subset
+    of the states, S's condition (~1e9) left float32 elimination with zero pivots (tested).
+    The Kalman gain on the whitened innovation is P_t Cwᵀ (P Cᵀ (C P Cᵀ + W̃)⁻¹ = P_t Cᵀ W̃⁻¹).
+    """
+    n = P.shape[0]
+    L = psd_factor(P)
+    stacked = jnp.concatenate([jnp.eye(n, dtype=P.dtype), safe_sqrt(pi)[:, None] * (C @ L)])
+    root = solve(_householder_r(stacked).T, L.T)  # R⁻ᵀ Lᵀ; Rᵀ is triangular, |R_jj| ≥ 1
+    return symmetrize(root.T @ root)
+
+
+def _householder_r(A: Array) -> Array:
+    """The n×n triangular factor R of A = Q R (A (m, n), m ≥ n), by n Householder
+    reflections in a `fori_loop`; one-hot masks instead of dynamic indexing keep each step
+    elementwise across a vmapped batch. LAPACK's geqrf is the batched call that costs more
+    under vmap and deadlocks on jaxlib 0.10 with two devices (see `psd_factor`)."""
+    m, n = A.shape
+    rows = jnp.arange(m)
+    eye = jnp.eye(m, n, dtype=A.dtype)
+
+    def reflect(j: Array, A: Array) -> Array:
+        onehot = (jnp.arange(n) == j).astype(A.dtype)
+        e_j = eye @ onehot  # the j-th unit vector of R^m
+        x = jnp.where(rows >= j, A @ onehot, 0.0)  # column j from row j down
+        x_j = jnp.sum(e_j * x)
+        norm = jnp.sqrt(jnp.sum(x * x))
+        alpha = -jnp.where(x_j >= 0, 1.0, -1.0) * norm  # the sign that avoids cancellation
+        v = x - alpha * e_j
+        vv = jnp.sum(v * v)
+        scale = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        return A - scale * v[:, None] * (v @ A)[None, :]
+
+    unroll = n <= MAX_UNROLLED_SENSORS
+    return jnp.triu(jax.lax.fori_loop(0, n, reflect, A, unroll=unroll)[:n])
+
+
+def use_information_form(C: Array) -> bool:
+    """Whether the filter runs in the n×n information form: more sensors than states."""
+    num_sensors, num_states = C.shape
+    return num_sensors > num_states
 
 
 def kalman_gain_whitened(P: Array, C: Array, pi: Array) -> tuple[Array, Array]:
@@ -196,15 +250,29 @@ def kalman_update(
     """Measurement update x̂_t, P_t (paper eqs. estimation, P_t).
 
     `innovation_w` is the whitened innovation L (ỹ − C x̂_{t|t-1}); a silent
-    sensor's entry is ignored exactly. The covariance uses the Joseph form
+    sensor's entry is ignored exactly. Up to n sensors the covariance is the Joseph form
     P_t = (I − K C) P (I − K C)^T + K W̃ K^T, written with whitened quantities
-    (K W̃ K^T = Kw Kw^T), which is a sum of PSD terms and stays PSD in float32.
+    (K W̃ K^T = Kw Kw^T), which is a sum of PSD terms and stays PSD in float32; with more
+    sensors than states it is the n×n `information_posterior`, and the gain P_t Cwᵀ.
     """
+    if use_information_form(C):
+        P_post = information_posterior(P, C, pi)
+        return xhat + P_post @ (C.T @ (safe_sqrt(pi) * innovation_w)), P_post
     Kw, Cw = kalman_gain_whitened(P, C, pi)
-    x_post = xhat + Kw @ innovation_w
+    return xhat + Kw @ innovation_w, _joseph(P, Kw, Cw)
+
+
+def posterior_covariance(P: Array, C: Array, pi: Array) -> Array:
+    """P_t of `kalman_update` alone (it does not depend on the innovation)."""
+    if use_information_form(C):
+        return information_posterior(P, C, pi)
+    return _joseph(P, *kalman_gain_whitened(P, C, pi))
+
+
+def _joseph(P: Array, Kw: Array, Cw: Array) -> Array:
+    """(I − Kw Cw) P (I − Kw Cw)ᵀ + Kw Kwᵀ, symmetrised."""
     I_KC = jnp.eye(P.shape[0], dtype=P.dtype) - Kw @ Cw
-    P_post = symmetrize(I_KC @ P @ I_KC.T + Kw @ Kw.T)
-    return x_post, P_post
+    return symmetrize(I_KC @ P @ I_KC.T + Kw @ Kw.T)
 
 
 def kalman_predict(

@@ -138,9 +138,7 @@ def rate_precision(
 def posterior_cov(B: Array, state: EnvState, scenario: Scenario) -> Array:
     """P_t after allocating B in `state` (no randomness): what `greedy` optimises."""
     _, pi = link_precision(B, state, scenario)
-    Kw, Cw = control.kalman_gain_whitened(state.P, scenario.C, pi)
-    I_KC = jnp.eye(scenario.num_states, dtype=state.P.dtype) - Kw @ Cw
-    return control.symmetrize(I_KC @ state.P @ I_KC.T + Kw @ Kw.T)
+    return control.posterior_covariance(state.P, scenario.C, pi)
 
 
 def step_bandwidth(

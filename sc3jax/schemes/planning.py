@@ -37,9 +37,12 @@ DESCENT_STEP_UP, DESCENT_STEP_DOWN = 1.5, 0.5
 
 
 def posterior(P: Array, xhat: Array, h2: Array, B: Array, scenario: Scenario) -> Array:
-    """P_t after allocating B (K,) on the channel h2 with the prior (x̂, P) (model §1.6)."""
+    """P_t after allocating B (K,) on the channel h2 with the prior (x̂, P) (model §1.6):
+    the K×K form above, or the filter's n×n square-root information form for K > n."""
     s = scenario
     _, pi = env.rate_precision(B, h2, env.signal_variance(xhat, P, s), s)
+    if control.use_information_form(s.C):  # n×n work for K > n sensors
+        return control.information_posterior(P, s.C, pi)
     CP = matmul(s.C, P)
     eye = jnp.eye(s.num_sensors, dtype=P.dtype)
     gain = solve(eye + pi[:, None] * matmul(CP, s.C.T), pi[:, None] * CP)
