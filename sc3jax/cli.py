@@ -23,7 +23,7 @@ import jax
 
 import sc3jax
 from sc3jax import agents, devices
-from sc3jax.configure import configure_cpu, initialize_distributed
+from sc3jax.configure import configure_compile_cache, configure_cpu, initialize_distributed
 from sc3jax.evaluation import sweep
 from sc3jax.files import atomic_target, json_text, versions, write_atomic
 from sc3jax.loop.scenario import SYSTEMS
@@ -320,7 +320,7 @@ LEGACY_AGENT = ("--algo", "ppo", "--preset", "tuned")
 def _resumed_args(args: argparse.Namespace) -> argparse.Namespace:
     """`train --resume DIR`: the run's own command line from DIR/run.json (every setting
     comes from there, so any other flag given beside --resume is refused)."""
-    given = [a for a in _without_process_flags(args.argv) if a.startswith("--")
+    given = [a for a in _without_machine_flags(args.argv) if a.startswith("--")
              and a.split("=")[0] not in ("--resume", "--quiet")]  # fmt: skip
     if given:
         raise ValueError(f"--resume: takes every setting from the run; drop {given[0]}")
@@ -378,7 +378,7 @@ def _fresh_run_dir(args: argparse.Namespace) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     # the agent and preset written out, so that a later change of the defaults cannot
     # change what --resume continues
-    argv = [*_without_process_flags(args.argv), "--algo", args.algo, "--preset", args.preset]
+    argv = [*_without_machine_flags(args.argv), "--algo", args.algo, "--preset", args.preset]
     write_atomic(out / RUN_FILE, json_text({"argv": argv, "versions": versions()}))
     return out
 
@@ -643,9 +643,32 @@ def _add_agent_args(p: argparse.ArgumentParser) -> None:
         group.add_argument(flag, **kwargs)
 
 
-#: The flags of a run as several processes (not saved in run.json: a run may be resumed
-#: with another layout).
-PROCESS_FLAGS = ("--coordinator", "--num-processes", "--process-id")
+#: The flags of a run as several processes and the machine's compile cache (not saved in
+#: run.json: a run may be resumed with another layout, on another machine).
+MACHINE_FLAGS = ("--coordinator", "--num-processes", "--process-id", "--compile-cache")
+#: Environment variable with the default of --compile-cache ('none' turns it off).
+COMPILE_CACHE_ENV = "SC3JAX_COMPILE_CACHE"
+
+
+def _add_cache_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--compile-cache",
+        metavar="DIR",
+        help="keep compiled programs here for later runs ('none': off; default: "
+        f"${COMPILE_CACHE_ENV}, else JAX_COMPILATION_CACHE_DIR if set, else "
+        "$XDG_CACHE_HOME/sc3jax/jax or ~/.cache/sc3jax/jax)",
+    )
+
+
+def _compile_cache(flag: str | None) -> None:
+    """Turn on the persistent compile cache that --compile-cache or its defaults name."""
+    choice = flag if flag is not None else os.environ.get(COMPILE_CACHE_ENV) or None
+    if choice is None:
+        if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+            return  # JAX reads the user's own setting itself
+        choice = str(Path(os.environ.get("XDG_CACHE_HOME") or "~/.cache") / "sc3jax" / "jax")
+    if choice.strip().lower() != "none":
+        configure_compile_cache(choice)
 
 
 def _add_process_args(p: argparse.ArgumentParser) -> None:
@@ -656,15 +679,15 @@ def _add_process_args(p: argparse.ArgumentParser) -> None:
     dist.add_argument("--process-id", type=int, metavar="I", help="this process, in [0, N)")
 
 
-def _without_process_flags(argv: list[str]) -> list[str]:
-    """`argv` less the PROCESS_FLAGS and their values."""
+def _without_machine_flags(argv: list[str]) -> list[str]:
+    """`argv` less the MACHINE_FLAGS and their values."""
     kept, skip = [], False
     for token in argv:
         if skip:
             skip = False
-        elif token in PROCESS_FLAGS:
+        elif token in MACHINE_FLAGS:
             skip = True
-        elif not token.startswith(tuple(f"{flag}=" for flag in PROCESS_FLAGS)):
+        elif not token.startswith(tuple(f"{flag}=" for flag in MACHINE_FLAGS)):
             kept.append(token)
     return kept
 
@@ -717,6 +740,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "evaluated first, on the same draws (repeatable)")  # fmt: skip
     _add_overwrite_arg(ev)
     _add_paired_arg(ev)
+    _add_cache_arg(ev)
     ev.set_defaults(func=cmd_evaluate)
 
     tr = sub.add_parser("train", help="train agents, then evaluate them next to the baselines")
@@ -749,6 +773,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "WANDB_MODE=offline for no network)")  # fmt: skip
     _add_process_args(tr)
     _add_agent_args(tr)
+    _add_cache_arg(tr)
     tr.set_defaults(func=cmd_train)
 
     sw = sub.add_parser("sweep", help="evaluate (and train) schemes over a scenario grid")
@@ -772,6 +797,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", default="runs/sweep", metavar="DIR", help="default: %(default)s")
     _add_process_args(sw)
     _add_agent_args(sw)
+    _add_cache_arg(sw)
     sw.set_defaults(func=cmd_sweep)
     return parser
 
@@ -802,6 +828,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _check_seeds(args)
         _resolve_agent(args)
+        _compile_cache(args.compile_cache)
         return args.func(args)
     except ValueError as err:  # bad input: a clear message, no traceback
         print(f"sc3jax: error: {err}", file=sys.stderr)

@@ -1,9 +1,10 @@
 """Process-wide settings, each one explicit call with no import side effects: XLA flags
-for CPU runs, and joining a multi-process run."""
+for CPU runs, the persistent compilation cache, and joining a multi-process run."""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 #: Single-threaded Eigen: the loop's tiny batched matrix products run several times
 #: faster on CPU than with Eigen's intra-op threads (README "Performance").
@@ -32,6 +33,34 @@ def configure_cpu(devices: int | None = None) -> str:
     flags += [flag for flag in wanted if flag.split("=")[0] not in present]
     os.environ["XLA_FLAGS"] = " ".join(flags)
     return os.environ["XLA_FLAGS"]
+
+
+def configure_compile_cache(directory: str | os.PathLike[str]) -> Path:
+    """Keep compiled XLA programs in `directory` across processes (JAX's persistent
+    compilation cache), so that a later run of the same program skips compilation (the
+    paper's PPO agent: 39 s → 32 s of training on 2 CPU cores). JAX keys each entry by
+    the program, the compile options and the jax/jaxlib versions; it is a cache, safe to
+    delete. Call it before the first compilation.
+
+    Args:
+      directory: created if missing.
+
+    Returns:
+      The directory, resolved.
+
+    Raises:
+      ValueError: naming --compile-cache, when `directory` is a file or cannot be made.
+    """
+    import jax
+
+    path = Path(directory).expanduser().resolve()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--compile-cache: must be a directory it can write, or 'none'; "
+                         f"{path}: {err.strerror}") from None  # fmt: skip
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    return path
 
 
 def initialize_distributed(coordinator: str, num_processes: int, process_id: int) -> None:

@@ -9,9 +9,14 @@ a JAX option, not an XLA flag): the tests' programs are small and short-running,
 compilation dominates, and it takes about a third less CPU time that way.
 """
 
+import os
+
 import sc3jax
 
 sc3jax.configure_cpu()
+# the CLI's persistent compile cache stays off in tests (tests/test_cli.py turns it on in
+# a temporary directory): a test run writes nothing outside its temporary directories
+os.environ["SC3JAX_COMPILE_CACHE"] = "none"
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -3,6 +3,9 @@ grid axes take commas and/or spaces, agent flags are checked against --algo's co
 input, by class: tests/test_bad_inputs.py."""
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -147,6 +150,58 @@ def test_sac_ent_coef_auto_flag():
 
     args = build_parser().parse_args(["train", "--algo", "sac", "--ent-coef", "auto"])
     assert _agent_config(args).ent_coef == "auto"
+
+
+# --------------------------------------------------------------------------- compile cache
+
+
+def test_compile_cache_flag_environment_and_default(tmp_path, monkeypatch):
+    """--compile-cache wins, then $SC3JAX_COMPILE_CACHE, then JAX's own variable (left to
+    JAX), then the XDG cache directory; 'none' turns it off."""
+    from sc3jax import cli
+
+    chosen = []
+    monkeypatch.setattr(cli, "configure_compile_cache", chosen.append)
+    monkeypatch.setenv("SC3JAX_COMPILE_CACHE", str(tmp_path / "env"))
+    cli._compile_cache(str(tmp_path / "flag"))
+    cli._compile_cache(None)
+    cli._compile_cache("none")
+    monkeypatch.delenv("SC3JAX_COMPILE_CACHE")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
+    cli._compile_cache(None)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    cli._compile_cache(None)
+    assert chosen == [str(tmp_path / "flag"), str(tmp_path / "env"),
+                      str(tmp_path / "xdg" / "sc3jax" / "jax")]  # fmt: skip
+
+
+def test_compile_cache_that_is_a_file_is_refused_in_one_line(tmp_path, capsys):
+    target = tmp_path / "file"
+    target.write_text("")
+    argv = ["evaluate", "--schemes", "equal", "--episodes", "2", "--compile-cache", str(target)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("sc3jax: error: --compile-cache:") and err.count("\n") == 1
+
+
+@pytest.mark.slow  # two train runs in fresh processes
+def test_compile_cache_serves_a_second_run_with_the_same_results(tmp_path):
+    """The first run fills the cache; the second, served from it, prints the same table."""
+    cache = tmp_path / "cache"
+    argv = [sys.executable, "-m", "sc3jax", "train", "--algo", "ppo", "--total-steps", "256",
+            "--num-steps", "128", "--minibatch-size", "64", "--epochs", "1", "--episodes",
+            "4", "--baselines", "equal", "--eval-episodes", "0", "--no-tensorboard",
+            "--quiet", "--compile-cache", str(cache)]  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if k != "SC3JAX_COMPILE_CACHE"}
+    tables = []
+    for run in ("one", "two"):
+        done = subprocess.run([*argv, "--out", str(tmp_path / run)], env=env,
+                              capture_output=True, text=True, check=True)  # fmt: skip
+        tables.append(done.stdout.split("\n", 1)[1])  # less the training time line
+        if run == "one":
+            assert any(cache.iterdir()), "the first run cached nothing"
+    assert tables[0] == tables[1].replace(str(tmp_path / "two"), str(tmp_path / "one"))
 
 
 # --------------------------------------------------------------------------- train

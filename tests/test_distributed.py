@@ -199,9 +199,9 @@ def test_train_as_two_processes_and_resumed_so_equals_one_process(tmp_path: Path
     assert json.loads((two / "evaluation.json").read_text())["config"]["resumed_from"] == 16
 
 
-def test_run_files_keep_no_process_flags():
-    from sc3jax.cli import _without_process_flags
+def test_run_files_keep_no_machine_flags():
+    from sc3jax.cli import _without_machine_flags
 
     argv = ["--seeds", "2", "--coordinator", "h:1", "--process-id=1", "--num-processes", "2",
-            "--quiet"]  # fmt: skip
-    assert _without_process_flags(argv) == ["--seeds", "2", "--quiet"]
+            "--compile-cache", "/c", "--quiet", "--compile-cache=none"]  # fmt: skip
+    assert _without_machine_flags(argv) == ["--seeds", "2", "--quiet"]
