@@ -4,12 +4,13 @@
 
 Prints one table:
   (a) the paper setting (1 env × 2048 steps × 195 updates, 10 epochs, minibatch 256),
-      compile time apart (target: < 35 s in all);
+      compile time apart (target: ≤ 32 s in all);
   (b) a throughput setting (1024 envs × 16 steps, 10 epochs, minibatch 4096), for
-      both networks (target: ≥ 30,000 env-steps/s);
-  (c) environment only: random actions, 4096 auto-reset envs (target: ≥ 1e6 env-steps/s);
+      both networks (target: ≥ 45,000 env-steps/s with the paper's three-path network);
+  (c) environment only: random actions, 4096 auto-reset envs (target: ≥ 2e6 env-steps/s);
   (d) 8 seeds of (a) at once with `train_many` against one seed, per update
-      (target: < 5× one seed's time).
+      (target: ≤ 4.5× one seed's time).
+Where the time goes, and the floor of each: `experiments/profile_floor.py`.
 Times are wall-clock seconds of the compiled program (best of `--repeats`); CPU time
 is shown beside them, since other processes on a shared machine inflate wall time.
 `--quick` runs fewer updates (rates are per step, so they stay comparable).
@@ -58,7 +59,7 @@ def _time_call(call: Callable[[], object], repeats: int = 1) -> tuple[float, ...
 
 def env_rollout(num_envs: int, num_steps: int, scenario: Scenario) -> Callable:
     K = scenario.num_sensors
-    step = jax.vmap(wrappers.agent_step("allocation", auto_reset=True), in_axes=(0, 0, 0, None))
+    step = wrappers.vmapped_agent_step("allocation")
 
     def run(key: jax.Array) -> jax.Array:
         k_reset, k_act, k_env = jax.random.split(key, 3)
@@ -106,7 +107,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         add(
             "(a) paper", f"1x2048 x{paper.num_updates} upd, 10 ep, mb 256, {args.network}",
             *t, paper.num_updates * paper.batch_size,
-            f"total {total:.1f}s (195 upd) < 35s",
+            f"total {total:.1f}s (195 upd) <= 32s",
         )  # fmt: skip
 
     # (b) throughput setting, both networks
@@ -118,14 +119,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         t = _time(ppo.make_train(cfg), key, scenario, repeats=args.repeats)
         add(
             "(b) throughput", f"1024x16 x{cfg.num_updates} upd, 10 ep, mb 4096, {net}",
-            *t, cfg.num_updates * cfg.batch_size, ">= 30,000/s",
+            *t, cfg.num_updates * cfg.batch_size, ">= 45,000/s" if net == "three_path" else "",
         )  # fmt: skip
 
     # (c) environment only
     T = 64 if quick else 256
     if "c" in args.only:
         t = _time(env_rollout(4096, T, scenario), key, repeats=max(args.repeats, 2))
-        add("(c) env only", f"4096 envs x {T} steps, random actions", *t, 4096 * T, ">= 1e6/s")
+        add("(c) env only", f"4096 envs x {T} steps, random actions", *t, 4096 * T, ">= 2e6/s")
 
     # (d) 8 seeds at once vs one
     if "d" in args.only:
@@ -136,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         add("(d) 1 seed", f"as (a), x{cfg.num_updates} upd", *one, cfg.num_updates * 2048, "")
         add(
             "(d) 8 seeds", f"train_many, 8 keys, x{cfg.num_updates} upd", *many,
-            8 * cfg.num_updates * 2048, f"{many[2] / one[2]:.2f}x one seed < 5x",
+            8 * cfg.num_updates * 2048, f"{many[2] / one[2]:.2f}x one seed <= 4.5x",
         )  # fmt: skip
 
     print()

@@ -117,6 +117,30 @@ def test_composed_autoreset_step_is_bit_identical_to_the_hand_composition():
     assert any(terminated)
 
 
+def test_vmapped_autoreset_equals_the_per_environment_one_bit_for_bit():
+    """`vmapped_agent_step` (fresh episodes drawn only in cycles where one ended) equals
+    vmap(agent_step(auto_reset=True)) leaf for leaf, through cycles where no environment
+    and where some end (horizon 5; early terminations at 10 kHz with a threshold of 2)."""
+    per_env = jax.vmap(wrappers.agent_step("allocation", auto_reset=True), (0, 0, 0, None))
+    batched = wrappers.vmapped_agent_step("allocation")
+
+    @functools.partial(jax.jit, compiler_options=FAST_COMPILE)
+    def run(keys, states, actions, s):
+        return per_env(keys, states, actions, s), batched(keys, states, actions, s)
+
+    s = paper_scenario(B_max=10e3, cost_threshold=2.0, horizon=5, unstable_steps=2)
+    states, _ = jax.vmap(_reset, (0, None))(jax.random.split(jax.random.key(0), 6), s)
+    done_counts = set()
+    for i in range(10):
+        keys = jax.random.split(jax.random.key(200 + i), 6)
+        actions = jax.random.uniform(jax.random.key(300 + i), (6, 4), minval=-1.0, maxval=1.0)
+        ref, got = run(keys, states, actions, s)
+        _assert_tree_equal(got, ref)
+        done_counts.add(int(ref[3].sum()))
+        states = ref[0]
+    assert 0 in done_counts and done_counts - {0, 6}  # both branches of the cond
+
+
 def test_autoreset_resets_where_done():
     """The pre-reset observation is in info["final_obs"]; where done, the state is a fresh
     episode (t = 0, x̂ = 0, P = P1), else the stepped one (the trainers' contract)."""

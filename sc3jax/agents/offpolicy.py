@@ -53,7 +53,7 @@ from sc3jax.agents.registry import AgentSpec, register_agent
 from sc3jax.loop.env import EnvState, Observation, observation_sizes, reset
 from sc3jax.loop.reward import REWARDS, make_training_reward
 from sc3jax.loop.scenario import Scenario
-from sc3jax.loop.wrappers import agent_step
+from sc3jax.loop.wrappers import vmapped_agent_step
 
 Array = jax.Array
 Params = Any
@@ -325,7 +325,7 @@ def env_step(
     random_action = jax.random.uniform(k_rand, (N, K), dtype, -1.0, 1.0)
     warmup = state.step * N < config.learning_starts
     action = jnp.where(warmup, random_action, action)
-    step_envs = jax.vmap(agent_step("allocation", auto_reset=True), in_axes=(0, 0, 0, None))
+    step_envs = vmapped_agent_step("allocation")
     env_state, next_obs, reward, done, info = step_envs(
         jax.random.split(k_env, N), state.env_state, action, scenario
     )

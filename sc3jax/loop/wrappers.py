@@ -9,7 +9,9 @@ in the style of gymnax's auto-resetting step and brax's ``Wrapper``:
     step = with_auto_reset(with_action_map(action_to_bandwidth))
     state, obs, reward, done, info = step(key, state, action, scenario)
 
-`agent_step(action, auto_reset)` returns the composed step for a named action type.
+`agent_step(action, auto_reset)` returns the composed step for a named action type, and
+`vmapped_agent_step(action)` the auto-resetting step over a batch of environments, which
+draws fresh episodes only in cycles where one ended (`vmap_auto_reset`, same numbers).
 """
 
 from __future__ import annotations
@@ -101,16 +103,47 @@ def with_auto_reset(step: StepFn) -> StepFn:
     def step_auto(key: Array, state: EnvState, action: Array, scenario: Scenario):
         k_step, k_reset = jax.random.split(key)
         next_state, obs, reward, done, info = step(k_step, state, action, scenario)
-        reset_state, reset_obs = reset(k_reset, scenario)
-        pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
-        info = {**info, "final_obs": obs}
-        return (
-            jax.tree.map(pick, reset_state, next_state),
-            jax.tree.map(pick, reset_obs, obs),
-            reward,
-            done,
-            info,
+        state, obs_out = _reset_where_done(done, reset(k_reset, scenario), (next_state, obs))
+        return state, obs_out, reward, done, {**info, "final_obs": obs}
+
+    return step_auto
+
+
+def _reset_where_done(done: Array, fresh: tuple, stepped: tuple) -> tuple:
+    """`fresh` where `done` (leading axes of `done` broadcast over each leaf), else `stepped`."""
+
+    def pick(a: Array, b: Array) -> Array:
+        return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - done.ndim)), a, b)
+
+    return jax.tree.map(pick, fresh, stepped)
+
+
+def vmap_auto_reset(step: StepFn) -> StepFn:
+    """`jax.vmap(with_auto_reset(step))` over environments, with the same numbers bit for
+    bit, that draws the fresh episodes only in cycles where some environment's episode
+    ended (`lax.cond` on any(done)): the per-environment form draws a reset every cycle
+    and throws it away unless done, which was a third of the env-only step's time.
+
+    Args:
+      step: a per-environment step(key, state, action, scenario) without reset.
+
+    Returns:
+      step(keys (N,), states, actions (N, ...), scenario) over N environments; under a
+      further vmap (seeds) the cond becomes a select, i.e. the per-environment cost.
+    """
+    batched_step = jax.vmap(step, in_axes=(0, 0, 0, None))
+    batched_reset = jax.vmap(reset, in_axes=(0, None))
+
+    def step_auto(keys: Array, states: EnvState, actions: Array, scenario: Scenario):
+        split = jax.vmap(jax.random.split)(keys)
+        next_state, obs, reward, done, info = batched_step(split[:, 0], states, actions, scenario)
+        stepped = (next_state, obs)
+        states, obs_out = jax.lax.cond(
+            jnp.any(done),
+            lambda: _reset_where_done(done, batched_reset(split[:, 1], scenario), stepped),
+            lambda: stepped,
         )
+        return states, obs_out, reward, done, {**info, "final_obs": obs}
 
     return step_auto
 
@@ -121,6 +154,13 @@ def agent_step(action: str = "allocation", auto_reset: bool = False) -> StepFn:
     auto-resetting; the same function object for the same arguments (cached)."""
     step = with_action_map(get_action_map(action))
     return with_auto_reset(step) if auto_reset else step
+
+
+@functools.cache
+def vmapped_agent_step(action: str = "allocation") -> StepFn:
+    """The auto-resetting step of an agent over a batch of environments
+    (`vmap_auto_reset`): what the trainers' rollouts call; cached like `agent_step`."""
+    return vmap_auto_reset(with_action_map(get_action_map(action)))
 
 
 #: The allocation agent's step (action a ∈ [−1, 1]^K, no reset): what the adapters drive.

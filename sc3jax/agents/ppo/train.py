@@ -13,7 +13,7 @@ updates inside one `jit`; `train` is a pure function of (key, scenario), so
 
 Algorithm, following Stable-Baselines3 (SB3) wherever the paper is silent:
 
-- rollouts: `num_envs` auto-resetting environments (`wrappers.agent_step`, vmapped),
+- rollouts: `num_envs` auto-resetting environments (`wrappers.vmapped_agent_step`),
   `num_steps` steps each per update; actions a ~ N(μ(o), diag σ²) with a state-independent
   log σ, clipped to [−1, 1] for the environment, the log-prob taken at the
   unclipped sample (as SB3);
@@ -70,7 +70,7 @@ from sc3jax.agents.tokens import SensorTokens, sensor_tokens
 from sc3jax.loop.env import EnvState, Observation, observation_sizes, reset
 from sc3jax.loop.reward import make_training_reward
 from sc3jax.loop.scenario import Scenario
-from sc3jax.loop.wrappers import agent_step
+from sc3jax.loop.wrappers import vmapped_agent_step
 
 Array = jax.Array
 Params = Any
@@ -169,7 +169,7 @@ def collect_rollout(
     dtype = scenario.P1.dtype
     reward_fn = make_training_reward(config.reward, config.reward_scale, scenario)
     scheduling = config.action == "scheduling"
-    step_envs = jax.vmap(agent_step(config.action, auto_reset=True), in_axes=(0, 0, 0, None))
+    step_envs = vmapped_agent_step(config.action)
     params = state.params
 
     def env_step(carry: tuple, x: tuple[Array, Array]) -> tuple[tuple, Transition]:
