@@ -38,7 +38,7 @@ AXES = {"cost_vs_bmax": ["B_max"], "state_input_cost": ["B_max"], "throughput": 
 MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGURES,
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
            "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
-           "transfer")  # fmt: skip
+           "transfer", "profile_floor")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -264,6 +264,22 @@ def test_bench_scale_runs(tmp_path):
     assert all(r["memory_mib"] > 0 for r in rows if r["series"] in ("ppo", "step@4"))
     assert payload["exponents"]["n=4/greedy"] is not None
     assert (tmp_path / "bench_scale.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_profile_floor_runs(tmp_path):
+    """The profile's quick mode: a floor below each measured update, FLOPs counted, every
+    part of the env step timed, the JSON carrying the versions."""
+    importlib.import_module("experiments.profile_floor").main(["--quick", "--out", str(tmp_path)])
+    report = json.loads((tmp_path / "profile_floor.json").read_text())
+    peak = report["peak_gflops"]["one 1536^3 product"]
+    for name, floor in report["floors"].items():
+        assert 0 < floor["floor_update_s"] <= floor["measured_update_s"], name
+        gradient = report["settings"][name]["gradient"]
+        assert gradient["flops"] > 0 and gradient["gflops_per_s"] < 1.5 * peak, name
+    assert set(report["env_ns_per_step"]) >= {"random draws", "whole step", "step + auto-reset"}
+    assert all(v > 0 for v in report["env_ns_per_step"].values())
+    assert report["versions"]["jax"] == jax.__version__
 
 
 @pytest.mark.slow
