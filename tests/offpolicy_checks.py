@@ -73,6 +73,18 @@ def check_traced_hyperparameters_equal_single_runs(scenario, config, values):
         for k in single_metrics:
             np.testing.assert_allclose(np.asarray(metrics[k][i]), np.asarray(single_metrics[k]),
                                        rtol=2e-4, atol=2e-5, err_msg=f"{k} {i}")  # fmt: skip
-        chex.assert_trees_all_close(agents.select_agent(states, i).learner.actor_params,
-                                    state.learner.actor_params, rtol=2e-4, atol=2e-5)  # fmt: skip
+        # parameters: float32 summation order differs between the batched and the single
+        # program, and the drift grows over the run (3.0e-5 measured on jax 0.10.2 for TD3);
+        # the agent of the other values differs by far more (checked), so this still tells
+        # the two settings apart
+        mine = agents.select_agent(states, i).learner.actor_params
+        chex.assert_trees_all_close(mine, state.learner.actor_params, rtol=2e-4, atol=1e-4)
+        other = agents.select_agent(states, 1 - i).learner.actor_params
+        gap = max(
+            float(np.max(np.abs(a - b)))
+            for a, b in zip(
+                jax.tree.leaves(other), jax.tree.leaves(state.learner.actor_params), strict=True
+            )
+        )
+        assert gap > 10 * 1e-4, gap
     assert not np.allclose(metrics["critic_loss"][0], metrics["critic_loss"][1])
