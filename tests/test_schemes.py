@@ -247,6 +247,23 @@ def test_expected_cost_fn_matches_posterior_cov_and_its_gradient(system, num_sen
     np.testing.assert_allclose(np.asarray(g)[ok], np.asarray(g_ref)[ok], rtol=1e-7, atol=1e-14)
 
 
+@pytest.mark.slow  # 8 greedy episodes at K = 8
+def test_greedy_state_form_stays_finite_at_huge_precisions():
+    """σ_w² = 1e-9 (precisions up to 1e9) at K = 8 > MAX_UNROLLED_SENSORS, float32: every
+    greedy episode stays finite and greedy beats equal. Solving greedy's S = I + FᵀΠF by
+    elimination met zero pivots on the states greedy visits: half the episodes went
+    non-finite, all diverged."""
+    from sc3jax.evaluation import evaluate
+
+    K = 8
+    s = paper_scenario(num_sensors=K, B_max=400e3, sigma_w2=np.full(K, 1e-9))
+    assert K > greedy.MAX_UNROLLED_SENSORS
+    key = jax.random.PRNGKey(0)
+    result, equal = (evaluate(s, name, key, 8) for name in ("greedy", "equal"))
+    assert result.nonfinite == 0 and result.diverged == 0
+    assert float(result.cost_mean) < float(equal.cost_mean)
+
+
 def test_greedy_never_worse_than_equal(batch):
     s, states = batch
     f_greedy = np.asarray(_trace_cost(_run("greedy", states, s), states, s))

@@ -179,11 +179,17 @@ def information_posterior(P: Array, C: Array, pi: Array) -> Array:
     of the states, S's condition (~1e9) left float32 elimination with zero pivots (tested).
     The Kalman gain on the whitened innovation is P_t Cwᵀ (P Cᵀ (C P Cᵀ + W̃)⁻¹ = P_t Cᵀ W̃⁻¹).
     """
-    n = P.shape[0]
     L = psd_factor(P)
-    stacked = jnp.concatenate([jnp.eye(n, dtype=P.dtype), safe_sqrt(pi)[:, None] * (C @ L)])
-    root = solve(_householder_r(stacked).T, L.T)  # R⁻ᵀ Lᵀ; Rᵀ is triangular, |R_jj| ≥ 1
+    root = solve(information_factor(C @ L, pi).T, L.T)  # R⁻ᵀ Lᵀ; Rᵀ triangular, |R_jj| ≥ 1
     return symmetrize(root.T @ root)
+
+
+def information_factor(F: Array, pi: Array) -> Array:
+    """The triangular R (n, n) with RᵀR = I + Fᵀ Π F, for F (K, n) and precisions π (K,):
+    the QR factor of the stacked [I; Π½ F] (`_householder_r`), so |R_jj| ≥ 1 and S = RᵀR
+    is never formed (its condition is R's squared)."""
+    eye = jnp.eye(F.shape[1], dtype=F.dtype)
+    return _householder_r(jnp.concatenate([eye, safe_sqrt(pi)[:, None] * F]))
 
 
 def _householder_r(A: Array) -> Array:
