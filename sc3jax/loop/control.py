@@ -202,16 +202,18 @@ def _householder_r(A: Array) -> Array:
     eye = jnp.eye(m, n, dtype=A.dtype)
 
     def reflect(j: Array, A: Array) -> Array:
+        # products as broadcast sums: under vmap a batched dot of these sizes costs several
+        # times the fused elementwise form on CPU (see `schemes.planning.matmul`)
         onehot = (jnp.arange(n) == j).astype(A.dtype)
-        e_j = eye @ onehot  # the j-th unit vector of R^m
-        x = jnp.where(rows >= j, A @ onehot, 0.0)  # column j from row j down
+        e_j = jnp.sum(eye * onehot[None, :], axis=1)  # the j-th unit vector of R^m
+        x = jnp.where(rows >= j, jnp.sum(A * onehot[None, :], axis=1), 0.0)  # column j, rows ≥ j
         x_j = jnp.sum(e_j * x)
         norm = jnp.sqrt(jnp.sum(x * x))
         alpha = -jnp.where(x_j >= 0, 1.0, -1.0) * norm  # the sign that avoids cancellation
         v = x - alpha * e_j
         vv = jnp.sum(v * v)
         scale = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
-        return A - scale * v[:, None] * (v @ A)[None, :]
+        return A - (scale * v)[:, None] * jnp.sum(v[:, None] * A, axis=0)[None, :]
 
     unroll = n <= MAX_UNROLLED_SENSORS
     return jnp.triu(jax.lax.fori_loop(0, n, reflect, A, unroll=unroll)[:n])

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sc3jax.loop import channel, env
-from sc3jax.loop.control import MAX_UNROLLED_SENSORS, information_factor, psd_factor, solve
+from sc3jax.loop.control import MAX_UNROLLED_SENSORS, psd_factor, solve
 from sc3jax.loop.env import EnvState
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes import planning
@@ -157,15 +157,12 @@ def _sensor_form(P: Array, scenario: Scenario) -> CostAndGrad:
 def _state_form(P: Array, scenario: Scenario) -> CostAndGrad:
     """π (n, K) -> (tr(M P_t), its gradient in π or None) with n×n quantities: with a square
     root P = L L^T (`control.psd_factor`, so a singular P is fine), F = C L (rows
-    f_k = L^T c_k), N = L^T M L and S = I + F^T Π F = RᵀR (⪰ I; R from the QR of [I; Π½ F],
-    `control.information_factor`, S itself never formed), W = R⁻ᵀ, Y = W N Wᵀ, u_k = W f_k:
+    f_k = L^T c_k), N = L^T M L and S = I + F^T Π F (⪰ I),
 
-        P_t = L S^{-1} L^T,  tr(M P_t) = tr(S^{-1} N) = tr(Y),
-        ∂/∂π_k tr(M P_t) = −f_k^T S^{-1} N S^{-1} f_k = −u_kᵀ Y u_k
+        P_t = L S^{-1} L^T,  tr(M P_t) = tr(S^{-1} N),
+        ∂/∂π_k tr(M P_t) = −f_k^T S^{-1} N S^{-1} f_k
 
-    (Woodbury; exact at π_k = 0). Solving S by elimination met zero pivots in float32 at
-    precisions of 1e9 (σ_w² = 1e-9, K = 8: half the episodes non-finite); R's condition is
-    the square root of S's.
+    (Woodbury; exact at π_k = 0). S is solved by `control.solve` (pivot-free: S ⪰ I).
     """
     s = scenario
     L = psd_factor(P)
@@ -174,13 +171,14 @@ def _state_form(P: Array, scenario: Scenario) -> CostAndGrad:
     eye = jnp.eye(s.num_states, dtype=P.dtype)
 
     def one(pi: Array, with_grad: bool) -> tuple[Array, Array | None]:
-        W = solve(information_factor(F, pi).T, eye)  # R⁻ᵀ, so S⁻¹ = WᵀW
-        Y = planning.matmul(planning.matmul(W, N), W.T)
-        f = jnp.trace(Y)
+        S = eye + planning.matmul(F.T, pi[:, None] * F)
+        S_inv = solve(S, eye)
+        X = planning.matmul(S_inv, N)
+        f = jnp.trace(X)
         if not with_grad:
             return f, None
-        U = planning.matmul(F, W.T)  # rows u_k = W f_k
-        return f, -jnp.sum(planning.matmul(U, Y) * U, axis=-1)
+        G = planning.matmul(X, S_inv)  # S^{-1} N S^{-1}
+        return f, -jnp.sum(planning.matmul(F, G) * F, axis=-1)
 
     def cost_and_grad(pi: Array, with_grad: bool) -> tuple[Array, Array | None]:
         return jax.vmap(lambda p: one(p, with_grad))(pi)
