@@ -31,7 +31,7 @@ from sc3jax import Scenario, agents, env, paper_scenario, wrappers
 from sc3jax.agents import ppo
 
 
-def _time(fn: Callable, *args, repeats: int = 1) -> tuple[float, float, float, float]:
+def time_jit(fn: Callable, *args, repeats: int = 1) -> tuple[float, float, float, float]:
     """(compile wall, compile cpu, best run wall, its cpu) of jit(fn)(*args)."""
     w, c = time.perf_counter(), time.process_time()
     compiled = jax.jit(fn).lower(*args).compile()
@@ -45,7 +45,7 @@ def _time(fn: Callable, *args, repeats: int = 1) -> tuple[float, float, float, f
 
 
 def _time_call(call: Callable[[], object], repeats: int = 1) -> tuple[float, ...]:
-    """As `_time` for an already-jitted call: compile = first call − best later call."""
+    """As `time_jit` for an already-jitted call: compile = first call − best later call."""
     w, c = time.perf_counter(), time.process_time()
     jax.block_until_ready(call())
     first = (time.perf_counter() - w, time.process_time() - c)
@@ -102,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if quick:
         paper = dataclasses.replace(paper, total_steps=20 * paper.batch_size)
     if "a" in args.only:
-        t = _time(ppo.make_train(paper), key, scenario, repeats=args.repeats)
+        t = time_jit(ppo.make_train(paper), key, scenario, repeats=args.repeats)
         total = t[0] + t[2] * (195 / paper.num_updates)
         add(
             "(a) paper", f"1x2048 x{paper.num_updates} upd, 10 ep, mb 256, {args.network}",
@@ -116,7 +116,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             total_steps=(5 if quick else 20) * 1024 * 16, num_envs=1024, num_steps=16,
             minibatch_size=4096, epochs=10, network=net,
         )  # fmt: skip
-        t = _time(ppo.make_train(cfg), key, scenario, repeats=args.repeats)
+        t = time_jit(ppo.make_train(cfg), key, scenario, repeats=args.repeats)
         add(
             "(b) throughput", f"1024x16 x{cfg.num_updates} upd, 10 ep, mb 4096, {net}",
             *t, cfg.num_updates * cfg.batch_size, ">= 45,000/s" if net == "three_path" else "",
@@ -125,13 +125,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     # (c) environment only
     T = 64 if quick else 256
     if "c" in args.only:
-        t = _time(env_rollout(4096, T, scenario), key, repeats=max(args.repeats, 2))
+        t = time_jit(env_rollout(4096, T, scenario), key, repeats=max(args.repeats, 2))
         add("(c) env only", f"4096 envs x {T} steps, random actions", *t, 4096 * T, ">= 2e6/s")
 
     # (d) 8 seeds at once vs one
     if "d" in args.only:
         cfg = dataclasses.replace(paper, total_steps=(5 if quick else 20) * paper.batch_size)
-        one = _time(ppo.make_train(cfg), key, scenario, repeats=args.repeats)
+        one = time_jit(ppo.make_train(cfg), key, scenario, repeats=args.repeats)
         keys = jax.random.split(key, 8)
         many = _time_call(lambda: agents.train_many(keys, scenario, cfg), repeats=args.repeats)
         add("(d) 1 seed", f"as (a), x{cfg.num_updates} upd", *one, cfg.num_updates * 2048, "")

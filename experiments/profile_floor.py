@@ -27,7 +27,6 @@ import argparse
 import dataclasses
 import json
 import os
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ import jax.numpy as jnp
 import optax
 
 from experiments import setup
+from experiments.bench_ppo import time_jit
 from sc3jax import Scenario, env, files, paper_scenario, wrappers
 from sc3jax.agents import ppo
 from sc3jax.agents.ppo import losses, train
@@ -58,42 +58,23 @@ def _flops(compiled: Any) -> float:
     return float(analysis.get("flops", float("nan")))
 
 
-def _best(compiled: Any, *args: Any, repeats: int) -> float:
-    """Best wall seconds of `repeats` calls (after one warm-up call)."""
-    return _best_with_cores(compiled, *args, repeats=repeats)[0]
-
-
-def _best_with_cores(compiled: Any, *args: Any, repeats: int) -> tuple[float, float]:
-    """(best wall seconds, CPU seconds / wall seconds of that call: the cores it used)."""
-    jax.block_until_ready(compiled(*args))
-    best = (float("inf"), 0.0)
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(compiled(*args))
-        wall = time.perf_counter() - t0
-        best = min(best, (wall, (time.process_time() - c0) / wall))
-    return best
-
-
 def matmul_peak(repeats: int) -> dict[str, float]:
     """GFLOP/s of float32 matmuls: large single, two concurrent, and the layer shapes."""
     out: dict[str, float] = {}
     key = jax.random.key(0)
     big = jax.random.normal(key, (1536, 1536), jnp.float32)
-    single = _compile(lambda a: a @ a, big)
-    seconds, cores = _best_with_cores(single, big, repeats=repeats)
+    *_, seconds, cpu = time_jit(lambda a: a @ a, big, repeats=repeats)
+    cores = cpu / seconds
     out["one 1536^3 product"] = 2 * 1536**3 / seconds / 1e9
     out["cores used by one product"] = cores
-    pair = _compile(lambda a, b: (a @ a, b @ b), big, big + 1.0)
-    out["two 1536^3 products at once"] = (
-        2 * 2 * 1536**3 / _best(pair, big, big + 1.0, repeats=repeats) / 1e9
-    )
+    pair = time_jit(lambda a, b: (a @ a, b @ b), big, big + 1.0, repeats=repeats)[2]
+    out["two 1536^3 products at once"] = 2 * 2 * 1536**3 / pair / 1e9
     for rows in (256, 4096):
         x = jax.random.normal(key, (rows, 64), jnp.float32)
         w = jax.random.normal(key, (64, 64), jnp.float32)
         # 16 chained layers in one program, so that dispatch does not dominate
-        chain = _compile(lambda x, w: jax.lax.fori_loop(0, 16, lambda _, h: h @ w, x), x, w)
-        seconds = _best(chain, x, w, repeats=repeats)
+        chain = lambda x, w: jax.lax.fori_loop(0, 16, lambda _, h: h @ w, x)  # noqa: E731
+        seconds = time_jit(chain, x, w, repeats=repeats)[2]
         out[f"{rows}x64 @ 64x64 layer"] = 16 * 2 * rows * 64 * 64 / seconds / 1e9
     return out
 
@@ -138,20 +119,23 @@ def gradient_step(
     if seeds > 1:
         carry, batch = jax.tree.map(lambda x: jnp.stack([x] * seeds), (carry, batch))
     flops = _flops(_compile(step, carry, batch))
-    seconds = _best(_compile(steps, carry, batch), carry, batch, repeats=repeats) / count
+    seconds = time_jit(steps, carry, batch, repeats=repeats)[2] / count
     return {"seconds": seconds, "flops": flops, "gflops_per_s": flops / seconds / 1e9}
 
 
 def update_parts(config: ppo.PPOConfig, scenario: Scenario, repeats: int) -> dict[str, float]:
     """Seconds of one whole update and of its rollout alone (compiled programs)."""
     state = train.init_state(jax.random.key(1), scenario, config)
-    rollout = _compile(
-        lambda st: train.collect_rollout(jax.random.key(2), st, scenario, config), state
-    )
-    update = _compile(lambda st: train.update_step(st, scenario, config), state)
+
+    def rollout(st):
+        return train.collect_rollout(jax.random.key(2), st, scenario, config)
+
+    def update(st):
+        return train.update_step(st, scenario, config)
+
     return {
-        "rollout_seconds": _best(rollout, state, repeats=repeats),
-        "update_seconds": _best(update, state, repeats=repeats),
+        "rollout_seconds": time_jit(rollout, state, repeats=repeats)[2],
+        "update_seconds": time_jit(update, state, repeats=repeats)[2],
     }
 
 
@@ -214,7 +198,7 @@ def env_parts(num_envs: int, num_steps: int, scenario: Scenario, repeats: int) -
             cycle = lambda st, k: (batched(k, st, B, pi, actions), None)  # noqa: E731
             return jax.lax.scan(cycle, states, keys)[0]
 
-        seconds = _best(_compile(run, key, states), key, states, repeats=repeats)
+        seconds = time_jit(run, key, states, repeats=repeats)[2]
         out[name] = seconds / (num_steps * num_envs) * 1e9
     return out
 
