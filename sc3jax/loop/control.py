@@ -160,7 +160,7 @@ def psd_factor(A: Array) -> Array:
         col = jnp.where((rows >= j) & ok, residual / root, 0.0)
         return L + col[:, None] * mask[None, :]
 
-    # unrolled for small n: the loop's per-iteration overhead dominates a 4×4 factor
+    # unrolled up to MAX_UNROLLED_SENSORS, as `solve` is
     unroll = n <= MAX_UNROLLED_SENSORS
     return jax.lax.fori_loop(0, n, column, jnp.zeros_like(A), unroll=unroll)
 
