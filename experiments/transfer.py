@@ -4,14 +4,16 @@ sensors, evaluated unchanged at others, and trained at each (model §6.4).
     python -m experiments.transfer [--quick] [--out DIR] [--seed 0]
         [--sensors 4 10 20 50 100] [--train-at 4 10 20] [--transfer-from 10]
         [--khz-per-sensor 5] [--episodes 1000] [--steps 1200000] [--seeds 1]
-        [--distill-steps 100] [--teacher greedy] [--hidden 64] [--greedy-max 20]
+        [--distill-steps 100] [--teacher greedy] [--prior ''] [--hidden 64] [--learning-rate 1e-3]
+        [--greedy-max 20]
 
 Scenarios: K sensors observing the paper's 4-state plant (`paper_scenario(num_sensors=K)`,
 sensor k reads state k mod 4, positions uniform in the disc), with the same budget per
 sensor, B_max = `--khz-per-sensor` · K kHz (5 kHz: the K = 10 figure's 50 kHz point).
 `--seeds` token agents (`agents.make_config("apg", "tokens")`: `--distill-steps` DAgger
-steps from `--teacher`, then `--steps` env steps of the analytic gradient; training keys
-from `--seed`) are trained at each K of `--train-at` and at `--transfer-from`. At every
+steps from `--teacher`, then `--steps` env steps of the analytic gradient; with `--prior
+greedy` the residual token policy that corrects greedy's allocation, model §6.4; training
+keys from `--seed`) are trained at each K of `--train-at` and at `--transfer-from`. At every
 K of `--sensors`, on the same `--episodes` episodes (evaluation key `--seed` + 1): the
 references equal, sensing, communication and greedy
 (greedy up to `--greedy-max` sensors: it costs ~20 ms per env-cycle at K = 50 and ~60 ms
@@ -48,7 +50,9 @@ def _parse(argv: Sequence[str] | None):
         p.add_argument("--seeds", type=int, default=None)
         p.add_argument("--distill-steps", type=int, default=None)
         p.add_argument("--teacher", default="greedy", help="DAgger teacher (a causal scheme)")
+        p.add_argument("--prior", default="", help="scheme the token actor corrects ('': none)")
         p.add_argument("--hidden", type=int, default=64)
+        p.add_argument("--learning-rate", type=float, default=1e-3, help="Adam step size")
         p.add_argument("--greedy-max", type=int, default=20,
                        help="largest K at which greedy is evaluated")  # fmt: skip
 
@@ -89,7 +93,8 @@ def _train(args, budget: dict[str, Any]) -> tuple[Any, dict[int, Any]]:
     from sc3jax import agents
 
     config = agents.make_config("apg", "tokens", total_steps=args.steps, hidden=args.hidden,
-                                distill_steps=args.distill_steps, teacher=args.teacher)  # fmt: skip
+                                distill_steps=args.distill_steps, teacher=args.teacher,
+                                prior=args.prior, learning_rate=args.learning_rate)  # fmt: skip
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)
     trained = {}
     for K in sorted({*args.train_at, args.transfer_from}):

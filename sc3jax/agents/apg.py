@@ -69,11 +69,19 @@ from sc3jax.agents.networks import HIDDEN, TokenActor, dummy_observation
 from sc3jax.agents.normalization import RunningStats
 from sc3jax.agents.offpolicy import Actor
 from sc3jax.agents.registry import AgentSpec, register_agent
-from sc3jax.agents.tokens import dummy_tokens, sensor_tokens
+from sc3jax.agents.tokens import (
+    NUM_FEATURES,
+    NUM_PRIOR_FEATURES,
+    PRIOR_FLOOR,
+    dummy_tokens,
+    prior_shares,
+    sensor_tokens,
+    with_prior,
+)
 from sc3jax.loop.env import EnvState, Observation, observation_sizes, observe, reset, step_bandwidth
 from sc3jax.loop.reward import cost_floor
 from sc3jax.loop.scenario import Scenario
-from sc3jax.loop.wrappers import action_to_bandwidth, with_auto_reset
+from sc3jax.loop.wrappers import action_to_bandwidth, shares_to_action, with_auto_reset
 from sc3jax.schemes import planning
 from sc3jax.schemes.registry import BoundScheme, Scheme, get_scheme, scheme_names
 
@@ -89,6 +97,7 @@ NETWORKS = ("three_path", "tokens")
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "tokens": {"network": "tokens", "normalize_obs": False},
+    "greedy_residual": {"network": "tokens", "normalize_obs": False, "prior": "greedy"},
 }
 #: The float fields `train_many` can trace (arithmetic only).
 TRACEABLE = ("learning_rate", "max_grad_norm")
@@ -116,6 +125,9 @@ class APGConfig:
     distill_steps: int = 0
     teacher: str = "mpc"
     network: str = "three_path"  # NETWORKS
+    # a causal scheme whose allocation the token actor corrects (residual policy, model
+    # §6.4; "": none): shares softmax(log w_prior + z), the prior's at the start
+    prior: str = ""
 
     def __post_init__(self) -> None:
         check = ConfigChecker(self)
@@ -130,6 +142,11 @@ class APGConfig:
         check.bools(("normalize_obs",))
         check.choice("network", NETWORKS)
         check.unnormalised_tokens()
+        if self.prior:
+            check.require(self.network == "tokens", "prior", "needs network 'tokens'")
+            names = ", ".join(_causal_names())
+            check.require(_is_causal_scheme(self.prior), "prior",
+                          f"must be '' or a causal registered scheme ({names})")  # fmt: skip
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
         check.require(
             self.total_steps >= self.batch_size,
@@ -175,7 +192,15 @@ def actor_action(
     params: Params, obs: Observation, stats: RunningStats, config: APGConfig, scenario: Scenario
 ) -> Array:
     """a = tanh(f(o)) ∈ (−1, 1)^K, o normalised first when `config.normalize_obs`; the
-    token network reads `sensor_tokens(o, scenario)` instead (model §6.4)."""
+    token network reads `sensor_tokens(o, scenario)` instead (model §6.4), and with a
+    `config.prior` corrects that scheme's shares w: a = `shares_to_action`(softmax(log
+    max(w, PRIOR_FLOOR) + f))."""
+    if config.prior:
+        prior = prior_shares(obs, scenario, config.prior)
+        tokens = with_prior(sensor_tokens(obs, scenario), prior)
+        correction = TokenActor(config.hidden, out_gain=0.0).apply(params, tokens)
+        logits = jnp.log(jnp.maximum(prior, PRIOR_FLOOR)) + correction
+        return shares_to_action(jax.nn.softmax(logits, axis=-1))
     if config.network == "tokens":
         return jnp.tanh(TokenActor(config.hidden).apply(params, sensor_tokens(obs, scenario)))
     if config.normalize_obs:
@@ -185,8 +210,12 @@ def actor_action(
 
 
 def init_actor(key: Array, scenario: Scenario, config: APGConfig) -> Params:
-    """Fresh actor parameters (policy gain 0.01: the equal split) for `config.network`."""
+    """Fresh actor parameters (policy gain 0.01: the equal split) for `config.network`;
+    with a `config.prior` a zero output layer (the prior's allocation)."""
     dtype = scenario.P1.dtype
+    if config.prior:
+        dummy = dummy_tokens(dtype, num_features=NUM_FEATURES + NUM_PRIOR_FEATURES)
+        return TokenActor(config.hidden, out_gain=0.0).init(key, dummy)
     if config.network == "tokens":
         return TokenActor(config.hidden).init(key, dummy_tokens(dtype))
     dummy = dummy_observation(observation_sizes(scenario), dtype)

@@ -219,14 +219,17 @@ def token_features(tokens: SensorTokens, hidden: int) -> Array:
 
 
 class TokenActor(nn.Module):
-    """`token_features` → one score per sensor (Dense(1), policy gain 0.01: an untrained
-    actor allocates the equal split): APG's token actor (model §6.4)."""
+    """`token_features` → one score per sensor (Dense(1), gain `out_gain`: at the policy
+    gain 0.01 an untrained actor allocates the equal split, at 0 a residual one allocates
+    its prior's): APG's token actor (model §6.4)."""
 
     hidden: int = HIDDEN
+    out_gain: float = POLICY_GAIN
 
     @nn.compact
     def __call__(self, tokens: SensorTokens) -> Array:
-        return dense(1, POLICY_GAIN, name="out")(token_features(tokens, self.hidden))[..., 0]
+        features = token_features(tokens, self.hidden)
+        return dense(1, self.out_gain, name="out")(features)[..., 0]
 
 
 class TokenActorCritic(nn.Module):

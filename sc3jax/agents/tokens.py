@@ -31,6 +31,12 @@ token set to one score z_k per sensor with weights that do not depend on K; perm
 the sensors permutes the scores. The agent maps scores to shares as every allocation
 agent does (paper eq. B_k on a_k = tanh(z_k) for APG, on the clipped Gaussian mean for
 PPO), which is a valid action for any K.
+
+A residual token policy (APG's `prior`, model §6.4) starts from a causal scheme's
+allocation w (`prior_shares`, e.g. greedy's, computed from the same observation): each
+token also carries w_k (`with_prior`), and the shares are softmax(log max(w_k,
+PRIOR_FLOOR) + z_k), so the untrained network (output layer zero) allocates what the
+prior does and training learns a correction on top of it.
 """
 
 from __future__ import annotations
@@ -41,9 +47,10 @@ import jax
 import jax.numpy as jnp
 
 from sc3jax.loop import env
-from sc3jax.loop.env import Observation
+from sc3jax.loop.env import EnvState, Observation
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes import planning
+from sc3jax.schemes.registry import get_scheme
 
 Array = jax.Array
 
@@ -60,6 +67,12 @@ WORTH_FLOOR = 1e-6
 NUM_FEATURES = 2 + 2 * len(SHARES) + 2 * len(MARGINAL_SHARES)
 #: Context features: log(1 + tr(M P)).
 NUM_CONTEXT = 1
+#: Features a prior allocation adds to each token (`with_prior`): K·w_k and
+#: log(max(K·w_k, PRIOR_FLOOR)), its share relative to the equal one.
+NUM_PRIOR_FEATURES = 2
+#: Floor of a prior share in the residual policy's logits, log(max(w_k, PRIOR_FLOOR)): a
+#: sensor the prior switches off gets ~1e-4 of the budget, below every rate's onset.
+PRIOR_FLOOR = 1e-4
 
 
 class SensorTokens(NamedTuple):
@@ -159,10 +172,59 @@ def sensor_tokens(obs: Observation, scenario: Scenario) -> SensorTokens:
     return fn(obs, scenario)
 
 
-def dummy_tokens(dtype: Any = jnp.float32, num_sensors: int = 1) -> SensorTokens:
-    """Zero tokens of `num_sensors` sensors: the shapes `TokenActor.init` needs."""
+def hub_state(obs: Observation, scenario: Scenario) -> EnvState:
+    """The `EnvState` that the hub's observation determines (one observation, no batch
+    axes): x̂, P (`covariance_from_observation`) and |h|² (`channel_from_observation`);
+    the true state and the episode counters, which no causal scheme reads, are zero."""
+    zero = jnp.zeros((), jnp.int32)
+    return EnvState(
+        x=jnp.zeros_like(obs.xhat),
+        xhat=obs.xhat,
+        P=covariance_from_observation(obs.cov, scenario.num_states),
+        h2=channel_from_observation(obs.channel, scenario),
+        t=zero,
+        unstable_count=zero,
+        diverged=jnp.zeros((), bool),
+    )
+
+
+def prior_shares(obs: Observation, scenario: Scenario, scheme: str) -> Array:
+    """The shares B_k / Σ B_i (..., K) that the registered causal `scheme` allocates at the
+    hub's state (`hub_state`), with a fixed key (a deterministic scheme such as greedy
+    ignores it) and no gradient: the base of the residual token policy (model §6.4).
+
+    Args:
+      obs: `env.observe`'s observation (any leading batch axes).
+      scenario: the unbatched scenario it was observed in.
+      scheme: a causal registered scheme (e.g. "greedy").
+    """
+    allocate = get_scheme(scheme)
+
+    def one(o: Observation) -> Array:
+        B = allocate(jax.random.key(0), hub_state(o, scenario), scenario)
+        return planning.bandwidth_shares(B)
+
+    fn = one
+    for _ in range(obs.channel.ndim - 1):
+        fn = jax.vmap(fn)
+    return jax.lax.stop_gradient(fn(obs))
+
+
+def with_prior(tokens: SensorTokens, shares: Array) -> SensorTokens:
+    """`tokens` with a prior allocation's shares (..., K) appended to each sensor's
+    features (NUM_PRIOR_FEATURES: K·w_k and log(max(K·w_k, PRIOR_FLOOR)))."""
+    relative = shares * shares.shape[-1]
+    extra = jnp.stack([relative, jnp.log(jnp.maximum(relative, PRIOR_FLOOR))], axis=-1)
+    return tokens._replace(sensors=jnp.concatenate([tokens.sensors, extra], axis=-1))
+
+
+def dummy_tokens(
+    dtype: Any = jnp.float32, num_sensors: int = 1, num_features: int = NUM_FEATURES
+) -> SensorTokens:
+    """Zero tokens of `num_sensors` sensors: the shapes `TokenActor.init` needs
+    (`num_features` NUM_FEATURES, + NUM_PRIOR_FEATURES with a prior)."""
     return SensorTokens(
-        jnp.zeros((num_sensors, NUM_FEATURES), dtype),
+        jnp.zeros((num_sensors, num_features), dtype),
         jnp.zeros((NUM_CONTEXT,), dtype),
         jnp.eye(num_sensors, dtype=dtype),
     )

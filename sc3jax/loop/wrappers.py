@@ -44,6 +44,13 @@ def action_to_bandwidth(action: Array, B_max: Array) -> Array:
     return share * B_max
 
 
+def shares_to_action(shares: Array) -> Array:
+    """An action a ∈ [−1, 1]^K whose eq. B_k split is `shares` (..., K) on the simplex:
+    a_k = 2 w_k / max_i w_i − 1, so `action_to_bandwidth(shares_to_action(w), B_max)` is
+    w · B_max (the inverse of eq. B_k up to its scale invariance)."""
+    return 2.0 * shares / jnp.max(shares, axis=-1, keepdims=True) - 1.0
+
+
 def schedule_to_bandwidth(mask: Array, B_max: Array) -> Array:
     """Transmission schedule → bandwidths (model §1.2, §3.7): the sensors with
     mask_k > 0.5 split B_max equally, the others get 0; none scheduled → B = 0 for all

@@ -1,0 +1,117 @@
+"""The residual token policy (APG's `prior`, model §6.4): the inverse of the paper's
+bandwidth split, an untrained residual actor allocates what its prior does, its gradient
+against finite differences in float64, and its settings are checked."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sc3jax import agents, env, paper_scenario
+from sc3jax.agents import apg
+from sc3jax.loop.wrappers import action_to_bandwidth, shares_to_action
+from sc3jax.schemes.registry import get_scheme
+
+SMALL = {"num_envs": 3, "window": 1, "hidden": 8}
+
+
+def test_shares_to_action_inverts_the_bandwidth_split():
+    """eq. B_k of `shares_to_action(w)` is w · B_max for shares with zeros and ties, and
+    the action lies in [−1, 1]."""
+    rng = np.random.default_rng(0)
+    shares = rng.dirichlet(np.ones(6), 50)
+    shares[:10, :3] = 0.0  # sensors switched off
+    shares[10:20] = 1.0  # the equal split
+    shares = jnp.asarray(shares / shares.sum(axis=1, keepdims=True), jnp.float32)
+    action = shares_to_action(shares)
+    assert float(jnp.min(action)) >= -1.0 and float(jnp.max(action)) <= 1.0
+    np.testing.assert_allclose(action_to_bandwidth(action, 40e3), shares * 40e3, atol=1e-2)
+
+
+@jax.jit
+def _visited_states(scenario):
+    """Four states, each after a reset and three unequal-split cycles."""
+
+    def one(key):
+        state, _ = env.reset(key, scenario)
+        w = jnp.linspace(1.0, 2.0, scenario.num_sensors)
+        for k in jax.random.split(key, 3):
+            state = env.step_bandwidth(k, state, scenario.B_max * w / jnp.sum(w), scenario)[0]
+        return state
+
+    return jax.vmap(one)(jax.random.split(jax.random.key(3), 4))
+
+
+def _residual_config(prior: str) -> apg.APGConfig:
+    return agents.make_config("apg", "tokens", prior=prior, total_steps=16, **SMALL)
+
+
+@pytest.mark.parametrize(
+    "prior, num_sensors",
+    [("sensing", 5), pytest.param("greedy", 3, marks=pytest.mark.slow),
+     pytest.param("greedy", 8, marks=pytest.mark.slow)],  # greedy's K×K and n×n forms
+)  # fmt: skip
+def test_untrained_residual_allocates_its_prior(prior, num_sensors):
+    """A fresh residual actor (zero output layer) allocates its prior's bandwidths, computed
+    from the hub's observation, to 1e-3 of the budget (the floor of the switched-off
+    shares, and greedy's flat optimum under the observation's rounding of P), at the
+    same expected cost tr(M P_t) to 1e-5."""
+    s = paper_scenario(num_sensors=num_sensors, B_max=5e3 * num_sensors)
+    config = _residual_config(prior)
+    state = apg.init_state(jax.random.key(0), s, config)
+    visited = _visited_states(s)
+    allocate = get_scheme(prior)
+
+    @jax.jit
+    def both(visited):
+        obs = jax.vmap(env.observe, in_axes=(0, None))(visited, s)
+        action = apg.policy_action(apg.policy_params(state), obs, config, s)
+        B = action_to_bandwidth(action, s.B_max)
+        B_prior = jax.vmap(lambda st: allocate(jax.random.key(0), st, s))(visited)
+        cost = jax.vmap(lambda b, st: jnp.sum(s.M * env.posterior_cov(b, st, s)))
+        return B, B_prior, cost(B, visited), cost(B_prior, visited)
+
+    B, B_prior, cost, cost_prior = both(visited)
+    assert float(jnp.max(jnp.abs(B_prior - B_prior[:, :1]))) > 0.05 * float(s.B_max)  # unequal
+    np.testing.assert_allclose(B, B_prior, atol=1e-3 * float(s.B_max))
+    np.testing.assert_allclose(cost, cost_prior, rtol=1e-5)
+
+
+def test_residual_gradient_matches_finite_differences(x64):
+    """d(one-cycle loss)/dθ along a random direction equals the central difference in
+    float64, from an actor whose correction is not zero, on the sensing prior (a constant
+    of the cycle: it is computed from the window's first state)."""
+    s = paper_scenario(num_sensors=3, B_max=20e3, dtype=jnp.float64)
+    config = _residual_config("sensing")
+    state = apg.init_state(jax.random.key(0), s, config)
+    draws = iter(jax.random.split(jax.random.key(5), 64))
+    params = jax.tree.map(
+        lambda p: 0.3 * jax.random.normal(next(draws), p.shape, jnp.float64), state.actor_params
+    )
+    direction = jax.tree.map(lambda p: jax.random.normal(next(draws), p.shape, p.dtype), params)
+    keys = jax.random.split(jax.random.key(1), config.num_envs)[None]
+    env_state = _visited_states(s)
+    env_state = jax.tree.map(lambda x: x[: config.num_envs], env_state)
+    loss = jax.jit(lambda p: apg.window_loss(p, state.obs_stats, env_state, keys, s,
+                                             config)[0])  # fmt: skip
+
+    def loss_along(step: float) -> jax.Array:
+        return loss(jax.tree.map(lambda p, d: p + step * d, params, direction))
+
+    grad = jax.jit(jax.grad(loss))(params)
+    analytic = sum(jnp.vdot(g, d) for g, d in
+                   zip(jax.tree.leaves(grad), jax.tree.leaves(direction), strict=True))  # fmt: skip
+    eps = 1e-6
+    numeric = (loss_along(eps) - loss_along(-eps)) / (2 * eps)
+    assert abs(float(analytic)) > 1e-6  # the correction matters
+    np.testing.assert_allclose(float(analytic), float(numeric), rtol=1e-6)
+
+
+def test_prior_settings_are_checked():
+    """A prior needs the token network and a causal scheme; the error names the field."""
+    with pytest.raises(ValueError, match=r"APGConfig.prior: needs network 'tokens'"):
+        apg.APGConfig(prior="greedy")
+    with pytest.raises(ValueError, match=r"APGConfig.prior: must be '' or a causal"):
+        apg.APGConfig(network="tokens", normalize_obs=False, prior="prescient")
+    with pytest.raises(ValueError, match=r"APGConfig.prior: must be '' or a causal"):
+        apg.APGConfig(network="tokens", normalize_obs=False, prior="no_such_scheme")
