@@ -28,6 +28,23 @@ def _tokens_of(state, scenario):
 
 
 _posterior = jax.jit(env.posterior_cov)
+# jitted too: initialising the token network op by op takes seconds
+_init_apg = jax.jit(apg.init_state, static_argnums=2)
+_init_params = jax.jit(networks.init_params, static_argnums=(1, 2, 3, 4))
+
+
+@jax.jit
+def _resets(keys, scenario):
+    """The reset states, one per key."""
+    return jax.vmap(env.reset, in_axes=(0, None))(keys, scenario)[0]
+
+
+@jax.jit
+def _inverted(state, scenario):
+    """(P, |h|²) recovered from the state's observation."""
+    obs = env.observe(state, scenario)
+    P = tokens.covariance_from_observation(obs.cov, scenario.num_states)
+    return P, tokens.channel_from_observation(obs.channel, scenario)
 
 
 @jax.jit
@@ -37,24 +54,25 @@ def _scores(params, toks):
 
 @jax.jit
 def _visited_state(scenario, seed=0):
-    """A state after a reset and three equal-split cycles (P away from P1)."""
+    """A state after a reset and three equal-split cycles (P away from P1; a scan, so one
+    cycle is compiled, not three)."""
     key = jax.random.key(seed)
     state, _ = env.reset(key, scenario)
-    for k in jax.random.split(key, 3):
-        B = jnp.full((scenario.num_sensors,), scenario.B_max / scenario.num_sensors)
-        state = env.step_bandwidth(k, state, B, scenario)[0]
-    return state
+    B = jnp.full((scenario.num_sensors,), scenario.B_max / scenario.num_sensors)
+
+    def cycle(state, k):
+        return env.step_bandwidth(k, state, B, scenario)[0], None
+
+    return jax.lax.scan(cycle, state, jax.random.split(key, 3))[0]
 
 
 def test_observation_inverts_to_the_covariance_and_the_channel(x64):
     """P and |h|² recovered from the observation's scaled groups equal the state's."""
     s = paper_scenario(num_sensors=7, dtype=jnp.float64)
     state = _visited_state(s)
-    obs = env.observe(state, s)
-    P = tokens.covariance_from_observation(obs.cov, s.num_states)
+    P, h2 = _inverted(state, s)
     np.testing.assert_allclose(P, state.P, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(tokens.channel_from_observation(obs.channel, s), state.h2,
-                               rtol=1e-10)  # fmt: skip
+    np.testing.assert_allclose(h2, state.h2, rtol=1e-10)
 
 
 @pytest.mark.parametrize("mode", ["innovation", "second_moment"])
@@ -140,8 +158,7 @@ def test_one_set_of_weights_serves_any_number_of_sensors():
     params = _random_actor(jax.random.key(4))
     for K in (1, 4, 23):
         s = paper_scenario(num_sensors=K, B_max=5e3 * K)
-        states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.key(K), 3),
-                                                         s)[0]  # fmt: skip
+        states = _resets(jax.random.split(jax.random.key(K), 3), s)
         toks = _tokens_of(states, s)
         assert toks.sensors.shape == (3, K, tokens.NUM_FEATURES)
         shares = action_to_bandwidth(jnp.tanh(_scores(params, toks)), 1.0)
@@ -162,14 +179,18 @@ def test_token_config_is_checked_and_needs_the_scenario():
         apg.APGConfig(network="attention")
     config = agents.make_config("apg", "tokens", total_steps=256, **TINY)
     s = paper_scenario(num_sensors=3)
-    state = apg.init_state(jax.random.key(0), s, config)
+    state = _init_apg(jax.random.key(0), s, config)
     with pytest.raises(ValueError, match="reads the scenario"):
         agents.make_actor(state, config)
     with pytest.raises(ValueError, match="not exportable"):
         export_actor_npz(state, config, "unused.npz")
-    obs = env.reset(jax.random.key(1), s)[1]
-    want = apg.policy_action(apg.policy_params(state), obs, config, s)
-    np.testing.assert_allclose(agents.make_actor(state, config, s)(obs), want)
+    obs = jax.jit(env.reset)(jax.random.key(1), s)[1]
+    actor = agents.make_actor(state, config, s)
+    # one compiled program for both (op by op, the token network takes seconds)
+    got, want = jax.jit(
+        lambda obs: (actor(obs), apg.policy_action(apg.policy_params(state), obs, config, s))
+    )(obs)
+    np.testing.assert_allclose(got, want)
 
 
 @pytest.fixture(scope="module")
@@ -217,11 +238,12 @@ def test_ppo_token_network_is_equivariant_with_one_log_std():
     value unchanged; one log-std parameter, broadcast to every sensor, at K = 5 and 11."""
     s = paper_scenario(num_sensors=11, B_max=55e3)
     state = _visited_state(s, seed=2)
-    params = networks.init_params(jax.random.key(0), "tokens", (0, 0, 0), 0, 16)
+    params = _init_params(jax.random.key(0), "tokens", (0, 0, 0), 0, 16)
     assert params["params"]["log_std"].shape == ()
     order = np.random.default_rng(1).permutation(s.num_sensors)
     s_perm = _permuted(s, order)
 
+    @jax.jit
     def run(scenario, env_state):
         return networks.apply(params, _tokens_of(env_state, scenario), "tokens", 0, 16)
 
