@@ -3,6 +3,7 @@ against finite differences in float64, its covariance recursion against the
 environment's, that it learns, that seed batches equal single runs, and its export."""
 
 import dataclasses
+import functools
 
 import chex
 import jax
@@ -20,9 +21,10 @@ from sc3jax.schemes import planning
 SMALL = {"num_envs": 3, "window": 5, "hidden": 8}
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def _window(scenario, config, seed=0):
     """(initial train state, window keys) of a small run; the actor in the scenario's
-    dtype (Flax initialises float32 parameters)."""
+    dtype (Flax initialises float32 parameters). Jitted: op by op it takes seconds."""
     state = apg.init_state(jax.random.key(seed), scenario, config)
     dtype = scenario.P1.dtype
     state = state.replace(actor_params=jax.tree.map(lambda p: p.astype(dtype), state.actor_params))
@@ -43,13 +45,17 @@ def test_window_gradient_matches_finite_differences(x64, mode):
         lambda p: jax.random.normal(jax.random.key(7), p.shape, p.dtype), state.actor_params
     )
 
-    loss = jax.jit(lambda p: apg.window_loss(p, state.obs_stats, state.env_state, keys, s,
-                                             config)[0])  # fmt: skip
+    def loss(params):
+        return apg.window_loss(params, state.obs_stats, state.env_state, keys, s, config)[0]
+
+    # one compiled program gives the gradient and the losses of the central difference
+    loss_and_grad = jax.jit(jax.value_and_grad(loss))
 
     def loss_along(step: float) -> jax.Array:
-        return loss(jax.tree.map(lambda p, d: p + step * d, state.actor_params, direction))
+        shifted = jax.tree.map(lambda p, d: p + step * d, state.actor_params, direction)
+        return loss_and_grad(shifted)[0]
 
-    grad = jax.jit(jax.grad(loss))(state.actor_params)
+    grad = loss_and_grad(state.actor_params)[1]
     analytic = sum(jnp.vdot(g, d) for g, d in
                    zip(jax.tree.leaves(grad), jax.tree.leaves(direction), strict=True))  # fmt: skip
     eps = 1e-6
@@ -149,10 +155,10 @@ def test_export_matches_the_actor_with_normalisation(tmp_path, trained):
     """The NumPy forward pass of the exported actor (trunk, head, observation statistics)
     matches `policy_action`."""
     s, config, state, _ = trained
-    obs = jax.vmap(env.observe, in_axes=(0, None))(state.env_state, s)
+    obs = jax.jit(jax.vmap(env.observe, in_axes=(0, None)))(state.env_state, s)
     act = numpy_actor(export_actor_npz(state, config, tmp_path / "apg.npz"))
     assert (act.agent, act.action_dim) == ("apg", s.num_sensors)
-    want = np.asarray(agents.make_actor(state, config)(obs))
+    want = np.asarray(jax.jit(agents.make_actor(state, config))(obs))
     np.testing.assert_allclose(act(tuple(np.asarray(x) for x in obs)), want, atol=1e-5)
     assert float(np.max(np.abs(np.asarray(state.obs_stats.var.cov) - 1))) > 1e-3  # were used
 
