@@ -24,14 +24,16 @@ P_TX = 0.1  # W
 
 @partial(jax.jit, static_argnums=(2,))
 def _states(key, s, n, steps=3):
-    """States after env.reset and a few equal-allocation cycles, one per random key."""
+    """States after env.reset and a few equal-allocation cycles, one per random key (a
+    scan: one cycle to compile, not `steps`)."""
+
+    def cycle(state, k):
+        return env.step_bandwidth(k, state, baselines.equal(k, state, s), s)[0], None
 
     def one(k):
         k_reset, *ks = jax.random.split(k, steps + 1)
         state, _ = env.reset(k_reset, s)
-        for kk in ks:
-            state, *_ = env.step_bandwidth(kk, state, baselines.equal(kk, state, s), s)
-        return state
+        return jax.lax.scan(cycle, state, jnp.stack(ks))[0]
 
     return jax.vmap(one)(jax.random.split(key, n))
 
