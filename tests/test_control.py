@@ -45,6 +45,18 @@ def _systems():
 
 SYSTEMS = _systems()
 
+# The functions under test, jitted: op by op, each call is tens of small compilations.
+_lqr = jax.jit(control.lqr)
+_dare = jax.jit(control.dare)
+_dare_residual = jax.jit(control.dare_residual)
+_kalman_gain = jax.jit(control.kalman_gain)
+_kalman_gain_whitened = jax.jit(control.kalman_gain_whitened)
+_kalman_update = jax.jit(control.kalman_update)
+_kalman_predict = jax.jit(control.kalman_predict)
+_joseph = jax.jit(control._joseph)
+_posterior_covariance = jax.jit(control.posterior_covariance)
+_psd_factor = jax.jit(control.psd_factor)
+
 
 # --------------------------------------------------------------------------- LQR / DARE
 
@@ -54,11 +66,11 @@ def test_lqr_matches_python_control(x64, name):
     Phi, Gamma, Q, R = SYSTEMS[name]
     G_ref, S_ref, _ = ct.dlqr(Phi, Gamma, Q, R)
     args = [jnp.asarray(a, jnp.float64) for a in (Phi, Gamma, Q, R)]
-    G, S, M = control.lqr(*args)
+    G, S, M = _lqr(*args)
     assert S.dtype == jnp.float64
     assert _rel_err(S, S_ref) <= 1e-8
     assert _rel_err(G, G_ref) <= 1e-8
-    S_dare = control.dare(*args)
+    S_dare = _dare(*args)
     assert _rel_err(S_dare, S_ref) <= 1e-8
     # M = G^T (R + Γ^T S Γ) G from the reference quantities
     M_ref = G_ref.T @ (R + Gamma.T @ S_ref @ Gamma) @ G_ref
@@ -66,7 +78,7 @@ def test_lqr_matches_python_control(x64, name):
     # the closed loop is stable
     assert np.abs(np.linalg.eigvals(Phi - Gamma @ np.asarray(G))).max() < 1
     # Riccati residual: relative to max|S|
-    assert float(control.dare_residual(S, *args)) < 1e-12
+    assert float(_dare_residual(S, *args)) < 1e-12
 
 
 @pytest.mark.parametrize("name", list(SYSTEMS))
@@ -74,7 +86,7 @@ def test_lqr_float32_close_to_python_control(name):
     """The production dtype: float32 should still be accurate to a few 1e-5."""
     Phi, Gamma, Q, R = SYSTEMS[name]
     G_ref, S_ref, _ = ct.dlqr(Phi, Gamma, Q, R)
-    G, S, _ = control.lqr(*[jnp.asarray(a, jnp.float32) for a in (Phi, Gamma, Q, R)])
+    G, S, _ = _lqr(*[jnp.asarray(a, jnp.float32) for a in (Phi, Gamma, Q, R)])
     assert S.dtype == jnp.float32
     assert _rel_err(S, S_ref) < 1e-4
     assert _rel_err(G, G_ref) < 1e-4
@@ -83,9 +95,9 @@ def test_lqr_float32_close_to_python_control(name):
 def test_dare_residual_detects_wrong_solution(x64):
     """dare_residual is a real check: it is large for a wrong S."""
     Phi, Gamma, Q, R = (jnp.asarray(a) for a in SYSTEMS["paper"])
-    S = control.dare(Phi, Gamma, Q, R)
-    assert float(control.dare_residual(S, Phi, Gamma, Q, R)) < 1e-12
-    assert float(control.dare_residual(1.01 * S, Phi, Gamma, Q, R)) > 1e-3
+    S = _dare(Phi, Gamma, Q, R)
+    assert float(_dare_residual(S, Phi, Gamma, Q, R)) < 1e-12
+    assert float(_dare_residual(1.01 * S, Phi, Gamma, Q, R)) > 1e-3
 
 
 def test_lqr_vmap_matches_loop(x64):
@@ -98,7 +110,7 @@ def test_lqr_vmap_matches_loop(x64):
     batch = [jnp.asarray(np.stack(a)) for a in (Phis, Gammas, Qs, Rs)]
     Gb, Sb, Mb = jax.jit(jax.vmap(control.lqr))(*batch)
     for i in range(4):
-        G, S, M = control.lqr(*(jnp.asarray(a[i]) for a in (Phis, Gammas, Qs, Rs)))
+        G, S, M = _lqr(*(jnp.asarray(a[i]) for a in (Phis, Gammas, Qs, Rs)))
         np.testing.assert_allclose(Gb[i], G, rtol=1e-10, atol=1e-14)
         np.testing.assert_allclose(Sb[i], S, rtol=1e-10, atol=1e-14)
         np.testing.assert_allclose(Mb[i], M, rtol=1e-10, atol=1e-14)
@@ -164,12 +176,10 @@ def test_kalman_update_matches_textbook(x64, n, K):
     xhat, P, C, pi, y = _random_problem(rng, n, K)
     W = np.diag(1 / pi)
     K_ref, x_ref, P_ref = _ref_update(xhat, P, C, W, y)
-    Kg = control.kalman_gain(jnp.asarray(P), jnp.asarray(C), jnp.asarray(pi))
+    Kg = _kalman_gain(jnp.asarray(P), jnp.asarray(C), jnp.asarray(pi))
     np.testing.assert_allclose(Kg, K_ref, rtol=1e-10, atol=1e-12)
     innovation_w = np.sqrt(pi) * (y - C @ xhat)
-    x_post, P_post = control.kalman_update(
-        *(jnp.asarray(a) for a in (xhat, P, C, pi, innovation_w))
-    )
+    x_post, P_post = _kalman_update(*(jnp.asarray(a) for a in (xhat, P, C, pi, innovation_w)))
     np.testing.assert_allclose(x_post, x_ref, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(P_post, P_ref, rtol=1e-10, atol=1e-12)
     np.testing.assert_array_equal(P_post, np.asarray(P_post).T)
@@ -201,7 +211,7 @@ def test_kalman_update_float32_close_to_reference():
     rng = np.random.default_rng(11)
     xhat, P, C, pi, y = _random_problem(rng, 4, 4)
     _, x_ref, P_ref = _ref_update(xhat, P, C, np.diag(1 / pi), y)
-    x_post, P_post = control.kalman_update(
+    x_post, P_post = _kalman_update(
         *(jnp.asarray(a, jnp.float32) for a in (xhat, P, C, pi, np.sqrt(pi) * (y - C @ xhat)))
     )
     assert x_post.dtype == jnp.float32
@@ -217,7 +227,7 @@ def test_kalman_predict_matches_reference(x64):
     P = H @ H.T
     u = rng.standard_normal(m)
     Phi, Gamma, V = scenario.PHI1, scenario.GAMMA1, scenario.V1
-    xp, Pp = control.kalman_predict(*(jnp.asarray(a) for a in (x, P, u, Phi, Gamma, V)))
+    xp, Pp = _kalman_predict(*(jnp.asarray(a) for a in (x, P, u, Phi, Gamma, V)))
     np.testing.assert_allclose(xp, Phi @ x + Gamma @ u, rtol=1e-12)
     np.testing.assert_allclose(Pp, Phi @ P @ Phi.T + V, rtol=1e-12)
 
@@ -228,7 +238,7 @@ def test_zero_precision_gives_zero_gain(x64, k):
     n, K = 4, 4
     xhat, P, C, pi, y = _random_problem(rng, n, K)
     pi[k] = 0.0
-    Kg = np.asarray(control.kalman_gain(jnp.asarray(P), jnp.asarray(C), jnp.asarray(pi)))
+    Kg = np.asarray(_kalman_gain(jnp.asarray(P), jnp.asarray(C), jnp.asarray(pi)))
     assert np.all(Kg[:, k] == 0.0)
     assert np.all(np.isfinite(Kg))
     # reference: the same update without sensor k
@@ -236,15 +246,13 @@ def test_zero_precision_gives_zero_gain(x64, k):
     K_ref, x_ref, P_ref = _ref_update(xhat, P, C[keep], np.diag(1 / pi[keep]), y[keep])
     np.testing.assert_allclose(Kg[:, keep], K_ref, rtol=1e-10, atol=1e-12)
     innovation_w = np.sqrt(pi) * (y - C @ xhat)
-    x_post, P_post = control.kalman_update(
-        *(jnp.asarray(a) for a in (xhat, P, C, pi, innovation_w))
-    )
+    x_post, P_post = _kalman_update(*(jnp.asarray(a) for a in (xhat, P, C, pi, innovation_w)))
     np.testing.assert_allclose(x_post, x_ref, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(P_post, P_ref, rtol=1e-10, atol=1e-12)
     # whatever arrives in the silent sensor's innovation slot is ignored exactly
     junk = innovation_w.copy()
     junk[k] = 1e30
-    x_junk, P_junk = control.kalman_update(*(jnp.asarray(a) for a in (xhat, P, C, pi, junk)))
+    x_junk, P_junk = _kalman_update(*(jnp.asarray(a) for a in (xhat, P, C, pi, junk)))
     np.testing.assert_array_equal(x_junk, x_post)
     np.testing.assert_array_equal(P_junk, P_post)
 
@@ -254,7 +262,7 @@ def test_all_sensors_silent_leaves_prior_unchanged():
     xhat, P, C, _, _ = _random_problem(rng, 4, 4)
     pi = np.zeros(4)
     args = [jnp.asarray(a, jnp.float32) for a in (xhat, P, C, pi, rng.standard_normal(4))]
-    x_post, P_post = control.kalman_update(*args)
+    x_post, P_post = _kalman_update(*args)
     np.testing.assert_array_equal(x_post, args[0])
     np.testing.assert_allclose(P_post, args[1], rtol=1e-6)
 
@@ -275,7 +283,7 @@ def test_covariance_stays_psd_float32_unstable_system(random_C, K):
     pi = np.where(kind == 0, 0.0, np.where(kind == 1, rng.lognormal(0, 2, (steps, K)), 1e8))
     pi = jnp.asarray(pi, jnp.float32)
     innov = jnp.asarray(rng.standard_normal((steps, K)), jnp.float32)
-    G = control.lqr(Phi, Gamma, 0.01 * jnp.eye(n), 0.01 * jnp.eye(n))[0]
+    G = _lqr(Phi, Gamma, 0.01 * jnp.eye(n), 0.01 * jnp.eye(n))[0]
 
     def cycle(carry, inp):
         xhat, P = carry
@@ -312,13 +320,13 @@ def test_information_form_equals_the_innovation_form(x64, K):
     for prior in (P, H.T @ H):  # full rank, rank 2
         innovation_w = np.sqrt(pi) * (y - C @ xhat)
         args = [jnp.asarray(a) for a in (xhat, prior, C, pi, innovation_w)]
-        x_post, P_post = control.kalman_update(*args)
-        Kw, Cw = control.kalman_gain_whitened(*args[1:4])
-        P_ref = control._joseph(args[1], Kw, Cw)
+        x_post, P_post = _kalman_update(*args)
+        Kw, Cw = _kalman_gain_whitened(*args[1:4])
+        P_ref = _joseph(args[1], Kw, Cw)
         scale = np.abs(prior).max()
         np.testing.assert_allclose(P_post, P_ref, atol=1e-11 * scale)
         np.testing.assert_allclose(x_post, xhat + Kw @ innovation_w, atol=1e-10)
-        np.testing.assert_allclose(control.posterior_covariance(*args[1:4]), P_post)
+        np.testing.assert_allclose(_posterior_covariance(*args[1:4]), P_post)
 
 
 @pytest.mark.parametrize("rank", [4, 2, 0])
@@ -328,7 +336,7 @@ def test_psd_factor_reproduces_a_psd_matrix_of_any_rank(x64, rank):
     rng = np.random.default_rng(rank)
     H = rng.normal(size=(rank, 4))
     A = jnp.asarray(H.T @ H)
-    L = np.asarray(control.psd_factor(A))
+    L = np.asarray(_psd_factor(A))
     np.testing.assert_allclose(L @ L.T, A, atol=1e-12 * max(1.0, float(np.abs(A).max())))
     np.testing.assert_array_equal(L, np.tril(L))
     hlo = jax.jit(jax.vmap(control.psd_factor)).lower(jnp.tile(A, (8, 1, 1))).as_text()
