@@ -29,8 +29,12 @@ def ref_rate(B, h2, p=P_TX, N0=N0, T=T, eps=EPS):
     return np.clip(r, 0.0, shannon)
 
 
+#: jitted: op by op, each new shape or dtype is tens of small compilations
+_fbl_rate = jax.jit(channel.fbl_rate)
+
+
 def rate(B, h2, p=P_TX, T=T, eps=EPS):
-    return np.asarray(channel.fbl_rate(jnp.asarray(B), jnp.asarray(h2), p, N0, T, eps))
+    return np.asarray(_fbl_rate(jnp.asarray(B), jnp.asarray(h2), p, N0, T, eps))
 
 
 # --------------------------------------------------------------------------- rate
@@ -64,7 +68,7 @@ def test_fbl_rate_hand_computed_points(x64):
         )
         r = min(max(r, 0.0), B * math.log1p(gamma) / math.log(2))
         assert r > 0  # all these points are in the useful regime
-        got = float(channel.fbl_rate(B, h2, p, N0, T, EPS))
+        got = float(_fbl_rate(B, h2, p, N0, T, EPS))
         assert got == pytest.approx(r, rel=1e-10)
         assert got == pytest.approx(float(ref_rate(B, h2, p)), rel=1e-10)
 
@@ -72,15 +76,15 @@ def test_fbl_rate_hand_computed_points(x64):
 def test_fbl_rate_float32_matches_reference():
     B = np.linspace(1e3, B_MAX, 50)
     for h2 in (1e-14, 1e-13, 1e-12, 1e-11):
-        got = np.asarray(channel.fbl_rate(jnp.asarray(B, jnp.float32), h2, P_TX, N0, T, EPS))
+        got = np.asarray(_fbl_rate(jnp.asarray(B, jnp.float32), h2, P_TX, N0, T, EPS))
         assert got.dtype == np.float32
         np.testing.assert_allclose(got, ref_rate(B, h2), rtol=2e-4, atol=1.0)
 
 
 def test_fbl_rate_zero_at_zero_bandwidth():
     for h2 in (0.0, 1e-20, 1e-12, 1e-6):
-        assert float(channel.fbl_rate(0.0, h2, P_TX, N0, T, EPS)) == 0.0
-    R = channel.fbl_rate(jnp.zeros(4), jnp.full(4, 1e-12), P_TX, N0, T, EPS)
+        assert float(_fbl_rate(0.0, h2, P_TX, N0, T, EPS)) == 0.0
+    R = _fbl_rate(jnp.zeros(4), jnp.full(4, 1e-12), P_TX, N0, T, EPS)
     assert np.all(np.asarray(R) == 0.0)
 
 
@@ -143,7 +147,7 @@ def test_fbl_rate_finite_and_clamped_on_grid(x64, dtype):
     B = np.concatenate([[0.0, 1e-9, 1e-3, 1.0], np.linspace(100, 2 * B_MAX, 200)])
     Bg, hg = np.meshgrid(B, h2, indexing="ij")
     consts = [jnp.asarray(c, dtype) for c in (P_TX, N0, T, EPS)]  # as a scenario holds them
-    R = np.asarray(channel.fbl_rate(jnp.asarray(Bg, dtype), jnp.asarray(hg, dtype), *consts))
+    R = np.asarray(_fbl_rate(jnp.asarray(Bg, dtype), jnp.asarray(hg, dtype), *consts))
     assert R.dtype == dtype
     assert np.all(np.isfinite(R))
     assert np.all(R >= 0)
@@ -319,5 +323,5 @@ def test_fbl_rate_tiny_bandwidth_is_zero_not_inf():
     """float32: γ = h² p / (B N0) overflows for B ~ 1e-33 Hz; the rate must still be 0."""
     B = jnp.asarray([1e-38, 1e-33, 1e-20, 1e-6], jnp.float32)
     consts = [jnp.asarray(c, jnp.float32) for c in (P_TX, N0, T, EPS)]
-    R = np.asarray(channel.fbl_rate(B, jnp.float32(1e-10), *consts))
+    R = np.asarray(_fbl_rate(B, jnp.float32(1e-10), *consts))
     assert np.all(R == 0.0)
