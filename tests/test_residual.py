@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sc3jax import agents, env, paper_scenario
-from sc3jax.agents import apg
+from sc3jax.agents import apg, tokens
 from sc3jax.loop.wrappers import action_to_bandwidth, shares_to_action
 from sc3jax.schemes.registry import get_scheme
 
@@ -46,6 +46,10 @@ def _residual_config(prior: str) -> apg.APGConfig:
     return agents.make_config("apg", "tokens", prior=prior, total_steps=16, **SMALL)
 
 
+#: A fresh train state, jitted (op by op the token network's init takes seconds).
+_init_state = jax.jit(apg.init_state, static_argnums=(2,))
+
+
 @pytest.mark.parametrize(
     "prior, num_sensors",
     [("sensing", 5), pytest.param("greedy", 3, marks=pytest.mark.slow),
@@ -55,10 +59,11 @@ def test_untrained_residual_allocates_its_prior(prior, num_sensors):
     """A fresh residual actor (zero output layer) allocates its prior's bandwidths, computed
     from the hub's observation, to 1e-3 of the budget (the floor of the switched-off
     shares, and greedy's flat optimum under the observation's rounding of P), at the
-    same expected cost tr(M P_t) to 1e-5."""
+    expected cost tr(M P_t) of the prior to K·PRIOR_FLOOR relative (the floor's share of
+    each switched-off sensor is spent below its rate onset)."""
     s = paper_scenario(num_sensors=num_sensors, B_max=5e3 * num_sensors)
     config = _residual_config(prior)
-    state = apg.init_state(jax.random.key(0), s, config)
+    state = _init_state(jax.random.key(0), s, config)
     visited = _visited_states(s)
     allocate = get_scheme(prior)
 
@@ -74,7 +79,7 @@ def test_untrained_residual_allocates_its_prior(prior, num_sensors):
     B, B_prior, cost, cost_prior = both(visited)
     assert float(jnp.max(jnp.abs(B_prior - B_prior[:, :1]))) > 0.05 * float(s.B_max)  # unequal
     np.testing.assert_allclose(B, B_prior, atol=1e-3 * float(s.B_max))
-    np.testing.assert_allclose(cost, cost_prior, rtol=1e-5)
+    np.testing.assert_allclose(cost, cost_prior, rtol=num_sensors * tokens.PRIOR_FLOOR)
 
 
 def test_residual_gradient_matches_finite_differences(x64):
@@ -83,7 +88,7 @@ def test_residual_gradient_matches_finite_differences(x64):
     of the cycle: it is computed from the window's first state)."""
     s = paper_scenario(num_sensors=3, B_max=20e3, dtype=jnp.float64)
     config = _residual_config("sensing")
-    state = apg.init_state(jax.random.key(0), s, config)
+    state = _init_state(jax.random.key(0), s, config)
     draws = iter(jax.random.split(jax.random.key(5), 64))
     params = jax.tree.map(
         lambda p: 0.3 * jax.random.normal(next(draws), p.shape, jnp.float64), state.actor_params
@@ -92,13 +97,17 @@ def test_residual_gradient_matches_finite_differences(x64):
     keys = jax.random.split(jax.random.key(1), config.num_envs)[None]
     env_state = _visited_states(s)
     env_state = jax.tree.map(lambda x: x[: config.num_envs], env_state)
-    loss = jax.jit(lambda p: apg.window_loss(p, state.obs_stats, env_state, keys, s,
-                                             config)[0])  # fmt: skip
+
+    def loss(params):
+        return apg.window_loss(params, state.obs_stats, env_state, keys, s, config)[0]
+
+    # one compiled program gives the gradient and the losses of the central difference
+    loss_and_grad = jax.jit(jax.value_and_grad(loss))
 
     def loss_along(step: float) -> jax.Array:
-        return loss(jax.tree.map(lambda p, d: p + step * d, params, direction))
+        return loss_and_grad(jax.tree.map(lambda p, d: p + step * d, params, direction))[0]
 
-    grad = jax.jit(jax.grad(loss))(params)
+    grad = loss_and_grad(params)[1]
     analytic = sum(jnp.vdot(g, d) for g, d in
                    zip(jax.tree.leaves(grad), jax.tree.leaves(direction), strict=True))  # fmt: skip
     eps = 1e-6
