@@ -72,6 +72,11 @@ def _train(*flags: str) -> Argv:
     return lambda tmp: ["train", *TINY, "--out", str(tmp / "t"), *flags]
 
 
+def _apg(*flags: str) -> Argv:
+    return lambda tmp: ["train", "--algo", "apg", "--total-steps", "1024", "--out",
+                        str(tmp / "t"), *flags]  # fmt: skip
+
+
 def _sweep(*flags: str) -> Argv:
     return lambda tmp: ["sweep", "--episodes", "4", "--out", str(tmp / "s"), *flags]
 
@@ -450,6 +455,18 @@ CASES: list[tuple[str, str, Argv, str]] = [
     ("agent", "td3-flag-for-ppo", _train("--policy-delay", "2"), "--policy-delay"),
     ("agent", "sac-buffer-zero", _train("--algo", "sac", "--buffer-size", "0"), "buffer_size"),
     ("agent", "td3-tau-above-one", _train("--algo", "td3", "--tau", "2"), "tau"),
+    (
+        "agent",
+        "apg-prior-unknown",
+        _apg("--preset", "tokens", "--prior", "bogus"),
+        "APGConfig.prior: must be '' or a causal registered scheme",
+    ),
+    (
+        "agent",
+        "apg-prior-without-tokens",
+        _apg("--prior", "greedy"),
+        "APGConfig.prior: needs network 'tokens'",
+    ),
     # ---- grid: sweep axes
     ("grid", "no-equals", _sweep("--grid", "B_max"), "--grid: expected NAME=V1,V2"),
     ("grid", "no-name", _sweep("--grid", "=1"), "--grid: expected NAME=V1,V2"),
