@@ -23,7 +23,9 @@ def setup():
     out = params["params"]["actor"]["out"]
     big = {**out, "kernel": 100.0 * out["kernel"]}  # actions spread over [−1, 1]
     params = {"params": {**params["params"], "actor": {**params["params"]["actor"], "out": big}}}
-    state = ppo.init_state(jax.random.key(0), s, config).replace(params=params)
+    # jitted: the train state op by op is a hundred small compilations
+    state = jax.jit(ppo.init_state, static_argnums=2)(jax.random.key(0), s, config)
+    state = state.replace(params=params)
     return s, config, params, OnlineAllocator(state, config, s)
 
 
