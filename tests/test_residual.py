@@ -95,8 +95,8 @@ def test_residual_gradient_matches_finite_differences(x64):
     )
     direction = jax.tree.map(lambda p: jax.random.normal(next(draws), p.shape, p.dtype), params)
     keys = jax.random.split(jax.random.key(1), config.num_envs)[None]
-    env_state = _visited_states(s)
-    env_state = jax.tree.map(lambda x: x[: config.num_envs], env_state)
+    resets = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))
+    env_state = resets(jax.random.split(jax.random.key(2), config.num_envs), s)[0]
 
     def loss(params):
         return apg.window_loss(params, state.obs_stats, env_state, keys, s, config)[0]
