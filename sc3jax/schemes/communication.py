@@ -15,6 +15,12 @@ Array = jax.Array
 #: Knots of the piecewise-linear R'_k on the rising branch, and exact Newton polish steps.
 COMM_KNOTS = 8
 COMM_NEWTON_STEPS = 2
+#: The first knot lies this far into [b0, pk] on the geometric scale, not at b0: the onset
+#: is where the clamped rate crosses 0, so R there is float32 rounding noise and the
+#: clamp's tie can halve the slope (jnp.clip's derivative at a tie is ½) — a wrong maximum
+#: of R' that `cummin` then spreads over every knot (seen: −1 % of the sum rate at K = 5
+#: under a 1e-6 relative change of |h|²).
+COMM_ONSET_OFFSET = 1e-3
 
 
 def _active_sets(snr: Array) -> Array:
@@ -53,7 +59,8 @@ def communication(key: Array, state: EnvState, scenario: Scenario) -> Array:
 
     Method, exact for a fixed active set A (a concave problem, KKT = equal marginal rates):
       1. per sensor, b0 and pk by a geometric scan plus bisection (`rates.rising_branch`);
-      2. R'_k tabulated at COMM_KNOTS geometric knots on [b0, pk] and interpolated
+      2. R'_k tabulated at COMM_KNOTS geometric knots on [b0, pk] (the first just inside
+         the onset, COMM_ONSET_OFFSET) and interpolated
          piecewise-linearly; its inverse B_k(λ) is then piecewise-linear too, and so is
          F_A(λ) = Σ_{k∈A} B_k(λ). For every A at once, F_A is evaluated at all knot values
          λ and F_A(λ) = B_max is solved exactly between the bracketing knots (this is the
@@ -62,8 +69,10 @@ def communication(key: Array, state: EnvState, scenario: Scenario) -> Array:
       3. COMM_NEWTON_STEPS Newton steps on the exact KKT system (R'_k(B_k) = λ,
          Σ B_k = B_max, box [b0, pk]) per set, each kept only if it raises the exact sum rate;
       4. the set with the largest exact sum rate wins.
-    Measured on 6000 paper-scenario states (20/50/100 kHz, float64): relative gap to a
-    512-knot reference ≤ 6e-14 (≤ 1e-4 without the Newton polish); against brute-force
+    Measured on 6000 paper-scenario states (20/50/100 kHz, float64, after three unequal
+    splits): relative gap to a 512-knot reference ≤ 4e-14 (≤ 1e-4 without the Newton
+    polish); in float32 one state at a time, stable under a 1e-6 change of |h|² (tested);
+    against brute-force
     grids for K = 2, 3 it is never worse than the grid optimum.
     Active sets: all of them for K ≤ MAX_ENUMERATED_SENSORS, else SNR-ranked prefixes
     (`_active_sets`). Deterministic (ignores `key`).
@@ -76,7 +85,7 @@ def communication(key: Array, state: EnvState, scenario: Scenario) -> Array:
         return jax.jvp(lambda b: slope(b)[1], (B,), (jnp.ones_like(B),))
 
     b0, pk = rising_branch(rate, slope, B_max, K, dt)
-    u = jnp.linspace(0.0, 1.0, COMM_KNOTS, dtype=dt)[:, None]
+    u = jnp.linspace(COMM_ONSET_OFFSET, 1.0, COMM_KNOTS, dtype=dt)[:, None]
     x = b0 * (pk / b0) ** u  # (G, K) knots, geometric
     d = jax.lax.cummin(slope(x)[1], axis=0)  # R'(x), made non-increasing
     inverse = jax.vmap(jnp.interp, in_axes=(None, 1, 1), out_axes=-1)  # λ -> B_k(λ), (..., K)
