@@ -178,29 +178,20 @@ def test_communication_matches_brute_force(K, n, x64):
             assert grid_best * (1 - 1e-9) <= v <= grid_best + resolution, (B_max, a, b)
 
 
-def test_communication_is_stable_under_a_tiny_change_of_the_channel():
+def test_communication_is_stable_under_a_tiny_change_of_the_channel(batch):
     """float32, one state at a time (`lax.map`, as the online allocator runs it): a 1e-6
     relative change of every |h_k|² changes the optimum's sum rate by less than 1e-5
     relative, whichever of the two allocations is scored on whichever channel. With the
     first slope knot at the onset itself (where R is rounding noise and the clamp's tie
-    halves R'), 22 of 512 such states at K = 3 lost up to 8 %."""
-    s = paper_scenario(num_sensors=3, B_max=20e3)
-
-    @jax.jit
-    def pair(key):
-        def visited(k):  # after unequal splits, so that several sets are near their optimum
-            state = env.reset(k, s)[0]
-            w = jax.random.uniform(k, (s.num_sensors,), minval=0.5, maxval=2.0)
-            for k_step in jax.random.split(k, 3):
-                state = env.step_bandwidth(k_step, state, s.B_max * w / jnp.sum(w), s)[0]
-            return state
-
-        states = jax.vmap(visited)(jax.random.split(key, 256))
-        moved = states.replace(h2=states.h2 * (1 + 1e-6))
-        allocate = partial(schemes.SCHEMES["communication"], jax.random.key(0), scenario=s)
-        return states, moved, jax.lax.map(allocate, states), jax.lax.map(allocate, moved)
-
-    states, moved, B, B_moved = pair(jax.random.key(0))
+    halves R'), 27 of these 256 states at K = 3, 20 kHz lost up to 4 %."""
+    s, states = batch
+    moved = states.replace(h2=states.h2 * (1 + 1e-6))
+    allocate = jax.jit(
+        lambda states: jax.lax.map(
+            partial(schemes.SCHEMES["communication"], jax.random.key(0), scenario=s), states
+        )
+    )
+    B, B_moved = allocate(states), allocate(moved)
     for h2 in (states.h2, moved.h2):
         rate, rate_moved = (np.asarray(_sum_rate(b, h2, s)) for b in (B, B_moved))
         np.testing.assert_allclose(rate_moved, rate, rtol=1e-5)
