@@ -2,6 +2,7 @@
 training curves, a common final evaluation.
 
     python -m experiments.algorithms [--quick] [--out DIR] [--seed 0] [--offpolicy-steps N]
+                                     [--algorithms ppo apg apgd sac td3]
 
 Training curves: the mean training cost per cycle (mean c_t over the env steps of each
 PPO update / APG gradient step / off-policy logging cycle, exploration included; APG has
@@ -20,6 +21,10 @@ distilled APG ("apgd") 100 DAgger steps from mpc (1024 env steps each) before it
 its curve starts after the distillation (env steps and wall-clock seconds counted from
 the start, distillation included).
 Quick mode: 1 seed, ~1000 env steps each, 16 evaluation episodes.
+
+`--algorithms` trains a subset (in the order given); the files are then named after it,
+e.g. algorithms_ppo_apg_apgd.* for PPO against APG and the distilled APG alone (SAC and
+TD3 take most of the full run's time).
 
 Outputs (in --out, default runs/algorithms): algorithms.csv (algorithm, seed, env_steps,
 cost, expected_cost, episode_return per record; then rows with env_steps "eval" holding
@@ -63,12 +68,12 @@ def _curve_rows(algo: str, seeds: Sequence[int], metrics: dict, seconds: float) 
     return rows
 
 
-def _plot(rows: list[dict], path: Any, title: str) -> None:
+def _plot(rows: list[dict], path: Any, title: str, algorithms: Sequence[str]) -> None:
     fig, axes = plotting.new_figure((11.0, 4.2), ncols=2)
     panels = ((axes[0], "env_steps", "environment steps"),
               (axes[1], "wall_seconds", "wall-clock seconds (compile included)"))  # fmt: skip
     for ax, x, xlabel in panels:
-        for algo in ALGORITHMS:
+        for algo in algorithms:
             pts = [r for r in rows if r["algorithm"] == algo]
             steps = sorted({r["env_steps"] for r in pts})
             ys = [[r["cost"] for r in pts if r["env_steps"] == st] for st in steps]
@@ -84,12 +89,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     def add(p):
         p.add_argument("--offpolicy-steps", type=int, default=None,
                        help="SAC/TD3 env steps (default 1e5 full, 1000 quick)")  # fmt: skip
+        p.add_argument("--algorithms", nargs="+", choices=ALGORITHMS, default=list(ALGORITHMS),
+                       help="the algorithms to train (default: all)")  # fmt: skip
 
     setup.configure_cpu()
     args = setup.parse_args(__doc__.splitlines()[0], argv, add)
     clock = setup.RunClock()
+    algorithms = list(dict.fromkeys(args.algorithms))  # in the order given, once each
+    name = NAME if set(algorithms) == set(ALGORITHMS) else "_".join([NAME, *algorithms])
     out = setup.out_dir(args, NAME)
-    paths = setup.output_paths(out, NAME)
+    paths = setup.output_paths(out, name)
     b = budgets.algorithm_budget(args.quick, args.offpolicy_steps)
     cfgs = budgets.algorithm_configs(b, args.quick)
     scenario = paper_scenario(B_max=B_MAX)
@@ -99,7 +108,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     rows, results, timings = [], [], {}
     results.append(evaluate(scenario, "equal", eval_key, b["episodes"]))
-    for algo in ALGORITHMS:
+    for algo in algorithms:
         config = cfgs[algo]
         t0 = time.perf_counter()
         states, metrics = agents.train_many(keys, scenario, config)
@@ -125,10 +134,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     write_csv(rows, paths["csv"])
     curve = [r for r in rows if r["env_steps"] != "eval"]
     _plot(curve, paths["png"], f"Training at B_max = {B_MAX / 1e3:g} kHz, mean ± 95% CI "
-          f"over {len(seeds)} seed(s)")  # fmt: skip
+          f"over {len(seeds)} seed(s)", algorithms)  # fmt: skip
     payload = {
-        "figure": NAME,
-        "configs": {k: dataclasses.asdict(v) for k, v in cfgs.items()},
+        "figure": name,
+        "algorithms": algorithms,
+        "configs": {k: dataclasses.asdict(cfgs[k]) for k in algorithms},
         "budgets": b,
         "seeds": seeds,
         "train_seconds": timings,
