@@ -242,6 +242,19 @@ def test_algorithms(runs, root):
     assert (root / "algorithms" / "algorithms.png").stat().st_size > 0
 
 
+@pytest.mark.slow  # two quick trainings
+def test_algorithms_subset_is_named_after_it(tmp_path):
+    """`--algorithms apg ppo` trains those two, in that order, into algorithms_apg_ppo.*."""
+    payload = importlib.import_module("experiments.algorithms").main(
+        ["--quick", "--quiet", "--algorithms", "apg", "ppo", "apg", "--out", str(tmp_path)]
+    )
+    assert payload["figure"] == "algorithms_apg_ppo" and set(payload["configs"]) == {"apg", "ppo"}
+    assert [e["scheme"] for e in payload["evaluation"]] == ["equal", "apg_seed0", "ppo_seed0"]
+    rows = _read_csv(tmp_path / "algorithms_apg_ppo.csv")
+    assert {r["algorithm"] for r in rows} == {"apg", "ppo"}
+    assert (tmp_path / "algorithms_apg_ppo.png").stat().st_size > 0
+
+
 def test_growth_exponent_is_the_log_log_slope_from_k4():
     from experiments.bench_scale import growth_exponent
 
