@@ -23,9 +23,11 @@ def setup():
     out = params["params"]["actor"]["out"]
     big = {**out, "kernel": 100.0 * out["kernel"]}  # actions spread over [−1, 1]
     params = {"params": {**params["params"], "actor": {**params["params"]["actor"], "out": big}}}
-    # jitted: the train state op by op is a hundred small compilations
-    state = jax.jit(ppo.init_state, static_argnums=2)(jax.random.key(0), s, config)
-    state = state.replace(params=params)
+    # jitted: the train state op by op is a hundred small compilations; its own initial
+    # parameters, replaced, are dead code there (not compiled again)
+    state = jax.jit(lambda key, s, p: ppo.init_state(key, s, config).replace(params=p))(
+        jax.random.key(0), s, params
+    )
     return s, config, params, OnlineAllocator(state, config, s)
 
 
@@ -50,7 +52,7 @@ def _reference(s, config, params):
 def test_allocator_reproduces_the_simulated_loop(setup):
     s, config, params, alloc = setup
     cycle = _reference(s, config, params)
-    state, _ = env.reset(jax.random.key(0), s)
+    state, _ = jax.jit(env.reset)(jax.random.key(0), s)
     alloc.reset()
     keys = jax.random.split(jax.random.key(1), s.horizon)
     for t, k in enumerate(keys):
@@ -72,15 +74,20 @@ def test_allocator_reproduces_the_simulated_loop(setup):
 
 def test_whitened_update_matches_env_step_exactly(setup):
     s, config, params, alloc = setup
-    state, _ = env.reset(jax.random.key(3), s)
+    state, _ = jax.jit(env.reset)(jax.random.key(3), s)
     alloc.reset()
     key = jax.random.key(4)
     B = alloc.allocate(np.asarray(state.h2))
-    D, pi = env.link_precision(jnp.asarray(B), state, s)
-    z = jax.random.normal(jax.random.split(key, 3)[0], (s.num_sensors,))
-    innovation_w = jnp.sqrt(pi) * (s.C @ (state.x - state.xhat)) + z
+
+    @jax.jit  # the simulated cycle's whitened innovation and step (op by op: ~60 compilations)
+    def reference(key, state, B):
+        D, pi = env.link_precision(B, state, s)
+        z = jax.random.normal(jax.random.split(key, 3)[0], (s.num_sensors,))
+        innovation_w = jnp.sqrt(pi) * (s.C @ (state.x - state.xhat)) + z
+        return innovation_w, env.step_bandwidth(key, state, B, s)[0]
+
+    innovation_w, new = reference(key, state, jnp.asarray(B))
     alloc.update_whitened(np.asarray(innovation_w), B, np.asarray(state.h2))
-    new, _, _, _, _ = env.step_bandwidth(key, state, jnp.asarray(B), s)
     np.testing.assert_allclose(alloc.twin[0], new.xhat, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(alloc.twin[1], new.P, rtol=1e-5, atol=1e-6)
 
