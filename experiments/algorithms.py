@@ -8,9 +8,14 @@ Training curves: the mean training cost per cycle (mean c_t over the env steps o
 PPO update / APG gradient step / off-policy logging cycle, exploration included; APG has
 none) against env steps and against wall-clock seconds (each algorithm's measured
 training time, compilation included, spread evenly over its records: one compiled program
-gives no per-record times), mean ± 95% Student-t CI over seeds. Each final agent is then
-evaluated by the common evaluator (deterministic action, full-horizon episodes, the same
-evaluation key for every agent, and for the `equal` reference).
+gives no per-record times), mean ± 95% Student-t CI over seeds. The distilled APG's
+fine-tuning is APG's own program at APG's budget, so when both are trained its records
+are spread over its last `train_seconds["apg"]` seconds, after its distillation. The
+plot averages each curve over consecutive records (at most `PLOT_POINTS` points; APG's
+records, one per gradient step of 1024 env steps, are noisy); the CSV keeps every record.
+Each final agent is then evaluated by the common evaluator (deterministic action,
+full-horizon episodes, the same evaluation key for every agent, and for the `equal`
+reference).
 
 Budgets (`budgets.algorithm_budget`): full mode trains 3 seeds each; PPO 4e5 env steps
 (the paper's); SAC and TD3 1e5 env steps: they do one gradient step (batch 256, five
@@ -50,22 +55,45 @@ from sc3jax.evaluation.sweep import write_csv
 NAME = "algorithms"
 B_MAX = 40e3
 ALGORITHMS = ("ppo", "apg", "apgd", "sac", "td3")
+#: Most points per plotted training curve (consecutive records averaged).
+PLOT_POINTS = 100
 LABELS = {"ppo": "PPO (tuned)", "apg": "APG (analytic gradients)",
           "apgd": "APG distilled from mpc, fine-tuned", "sac": "SAC", "td3": "TD3"}  # fmt: skip
 
 
-def _curve_rows(algo: str, seeds: Sequence[int], metrics: dict, seconds: float) -> list[dict]:
+def _curve_rows(
+    algo: str, seeds: Sequence[int], metrics: dict, seconds: float, start: float = 0.0
+) -> list[dict]:
+    """One row per seed and record; the records spread evenly over (start, seconds]."""
     rows = []
     steps = np.asarray(metrics["env_steps"])
     records = steps.shape[1]
     for i, seed in enumerate(seeds):
         for j in range(records):
             rows.append({"algorithm": algo, "seed": seed, "env_steps": int(steps[i, j]),
-                         "wall_seconds": seconds * (j + 1) / records,
+                         "wall_seconds": start + (seconds - start) * (j + 1) / records,
                          "cost": float(metrics["cost"][i, j]),
                          "expected_cost": float(metrics["expected_cost"][i, j]),
                          "episode_return": float(metrics["episode_return"][i, j])})  # fmt: skip
     return rows
+
+
+def _binned_curve(rows: list[dict], x: str) -> tuple[list[float], list[float], list[float]]:
+    """x, mean cost and its 95% CI over seeds, each averaged over consecutive records
+    (at most PLOT_POINTS bins; a seed's bin mean is one sample of the CI)."""
+    steps = sorted({r["env_steps"] for r in rows})
+    seeds = sorted({r["seed"] for r in rows})
+    cost = {(r["seed"], r["env_steps"]): r["cost"] for r in rows}
+    at = {(r["seed"], r["env_steps"]): r[x] for r in rows}
+    width = -(-len(steps) // PLOT_POINTS)
+    xs, mean, ci = [], [], []
+    for first in range(0, len(steps), width):
+        group = steps[first : first + width]
+        per_seed = [np.nanmean([cost[s, st] for st in group]) for s in seeds]
+        xs.append(float(np.mean([at[s, st] for s in seeds for st in group])))
+        mean.append(float(np.nanmean(per_seed)))
+        ci.append(tables.t_ci95(per_seed))
+    return xs, mean, ci
 
 
 def _plot(rows: list[dict], path: Any, title: str, algorithms: Sequence[str]) -> None:
@@ -74,12 +102,8 @@ def _plot(rows: list[dict], path: Any, title: str, algorithms: Sequence[str]) ->
               (axes[1], "wall_seconds", "wall-clock seconds (compile included)"))  # fmt: skip
     for ax, x, xlabel in panels:
         for algo in algorithms:
-            pts = [r for r in rows if r["algorithm"] == algo]
-            steps = sorted({r["env_steps"] for r in pts})
-            ys = [[r["cost"] for r in pts if r["env_steps"] == st] for st in steps]
-            xs = [float(np.mean([r[x] for r in pts if r["env_steps"] == st])) for st in steps]
-            mean = [np.nanmean(y) for y in ys]
-            plotting.draw_band(ax, xs, mean, [tables.t_ci95(y) for y in ys], LABELS[algo])
+            xs, mean, ci = _binned_curve([r for r in rows if r["algorithm"] == algo], x)
+            plotting.draw_band(ax, xs, mean, ci, LABELS[algo])
         plotting.finish_axes(ax, xlabel, "training cost per cycle", title if x == "env_steps"
                              else "", logx=x == "wall_seconds", logy=True)  # fmt: skip
     plotting.save(fig, path)
@@ -119,7 +143,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             print(f"[{algo}] {len(seeds)} seed(s) × {steps} steps in {timings[algo]:.1f} s "
                   f"({len(seeds) * steps / timings[algo]:.0f} agent-steps/s, compile incl.)",
                   flush=True)  # fmt: skip
-        rows += _curve_rows(algo, seeds, metrics, timings[algo])
+        # the distilled agent fine-tunes with APG's program: its records follow its DAgger
+        start = timings[algo] - timings["apg"] if algo == "apgd" and "apg" in timings else 0.0
+        rows += _curve_rows(algo, seeds, metrics, timings[algo], start)
         for i, seed in enumerate(seeds):
             bound = agents.as_scheme(agents.select_agent(states, i), config)
             r = evaluate(scenario, bound, eval_key, b["episodes"], name=f"{algo}_seed{seed}")
