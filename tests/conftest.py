@@ -40,7 +40,6 @@ SLOWEST_FIRST = (
     "test_env.py",
     "test_sac.py",
     "test_networks.py",
-    "test_td3.py",
 )
 
 

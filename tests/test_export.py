@@ -53,7 +53,7 @@ def _stats(key, sizes):
 @pytest.mark.parametrize(
     ("network", "normalize_obs"),
     [pytest.param("three_path", False, marks=pytest.mark.slow),  # three_path: the next test
-     ("mlp", True),
+     pytest.param("mlp", True, marks=pytest.mark.slow),  # ~6 s; the fast tier: the next test
      pytest.param("three_path", True, marks=pytest.mark.slow),
      pytest.param("mlp", False, marks=pytest.mark.slow)],
 )  # fmt: skip

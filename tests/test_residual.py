@@ -82,6 +82,7 @@ def test_untrained_residual_allocates_its_prior(prior, num_sensors):
     np.testing.assert_allclose(cost, cost_prior, rtol=num_sensors * tokens.PRIOR_FLOOR)
 
 
+@pytest.mark.slow  # ~10 s: float64 compilations (APG's window gradient: test_apg's fast FD test)
 def test_residual_gradient_matches_finite_differences(x64):
     """d(one-cycle loss)/dθ along a random direction equals the central difference in
     float64, from an actor whose correction is not zero, on the sensing prior (a constant

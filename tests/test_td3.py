@@ -27,6 +27,7 @@ def small_scenario():
     return sc.paper_scenario(B_max=40e3, horizon=20)
 
 
+@pytest.mark.slow  # ~15 s of compilation; the off-policy core trains in test_sac's fast test
 def test_trains_and_acts(small_scenario):
     """A tiny run: metrics per logging cycle, finite losses once training started, the
     gradient-step count, a full buffer; the deterministic actor is a valid allocation."""

@@ -233,6 +233,7 @@ def test_online_allocator_serves_a_token_actor_at_a_new_k(trained_at_six):
     np.testing.assert_allclose(B, want, rtol=1e-5)
 
 
+@pytest.mark.slow  # ~4 s; the token network's equivariance: the APG actor's fast test
 def test_ppo_token_network_is_equivariant_with_one_log_std():
     """PPO's token actor-critic: permuting the sensors permutes the means and leaves the
     value unchanged; one log-std parameter, broadcast to every sensor, at K = 5 and 11."""
