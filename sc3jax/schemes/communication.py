@@ -18,8 +18,8 @@ COMM_NEWTON_STEPS = 2
 #: The first knot lies this far into [b0, pk] on the geometric scale, not at b0: the onset
 #: is where the clamped rate crosses 0, so R there is float32 rounding noise and the
 #: clamp's tie can halve the slope (jnp.clip's derivative at a tie is ½) — a wrong maximum
-#: of R' that `cummin` then spreads over every knot (seen: −1 % of the sum rate at K = 5
-#: under a 1e-6 relative change of |h|²).
+#: of R' that `cummin` then spreads over every knot (seen in float32, one state at a
+#: time: up to 8 % of the sum rate lost in 4 % of the states at K = 3).
 COMM_ONSET_OFFSET = 1e-3
 
 
@@ -72,8 +72,7 @@ def communication(key: Array, state: EnvState, scenario: Scenario) -> Array:
     Measured on 6000 paper-scenario states (20/50/100 kHz, float64, after three unequal
     splits): relative gap to a 512-knot reference ≤ 4e-14 (≤ 1e-4 without the Newton
     polish); in float32 one state at a time, stable under a 1e-6 change of |h|² (tested);
-    against brute-force
-    grids for K = 2, 3 it is never worse than the grid optimum.
+    against brute-force grids for K = 2, 3 it is never worse than the grid optimum.
     Active sets: all of them for K ≤ MAX_ENUMERATED_SENSORS, else SNR-ranked prefixes
     (`_active_sets`). Deterministic (ignores `key`).
     """
