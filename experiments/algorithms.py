@@ -130,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     keys = jax.vmap(jax.random.key)(np.asarray(seeds))
     eval_key = jax.random.key(10_000 + args.seed)
 
-    rows, results, timings = [], [], {}
+    evals, results, timings, curves = [], [], {}, {}
     results.append(evaluate(scenario, "equal", eval_key, b["episodes"]))
     for algo in algorithms:
         config = cfgs[algo]
@@ -143,22 +143,24 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             print(f"[{algo}] {len(seeds)} seed(s) × {steps} steps in {timings[algo]:.1f} s "
                   f"({len(seeds) * steps / timings[algo]:.0f} agent-steps/s, compile incl.)",
                   flush=True)  # fmt: skip
-        # the distilled agent fine-tunes with APG's program: its records follow its DAgger
-        start = timings[algo] - timings["apg"] if algo == "apgd" and "apg" in timings else 0.0
-        rows += _curve_rows(algo, seeds, metrics, timings[algo], start)
+        curves[algo] = metrics
         for i, seed in enumerate(seeds):
             bound = agents.as_scheme(agents.select_agent(states, i), config)
             r = evaluate(scenario, bound, eval_key, b["episodes"], name=f"{algo}_seed{seed}")
             results.append(r)
-            rows.append({"algorithm": algo, "seed": seed, "env_steps": "eval",
+            evals.append({"algorithm": algo, "seed": seed, "env_steps": "eval",
                          "cost": r.cost_mean, "expected_cost": r.expected_cost,
                          "episode_return": None, "cost_ci95": r.cost_ci95,
                          "diverged": r.diverged})  # fmt: skip
     print(format_table(results, f"Final agents at B_max = {B_MAX / 1e3:g} kHz "
                                 f"({b['episodes']} episodes, common key)"))  # fmt: skip
 
-    write_csv(rows, paths["csv"])
-    curve = [r for r in rows if r["env_steps"] != "eval"]
+    curve = []
+    for algo, metrics in curves.items():
+        # the distilled agent fine-tunes with APG's program: its records follow its DAgger
+        start = timings[algo] - timings["apg"] if algo == "apgd" and "apg" in timings else 0.0
+        curve += _curve_rows(algo, seeds, metrics, timings[algo], start)
+    write_csv(curve + evals, paths["csv"])
     _plot(curve, paths["png"], f"Training at B_max = {B_MAX / 1e3:g} kHz, mean ± 95% CI "
           f"over {len(seeds)} seed(s)", algorithms)  # fmt: skip
     payload = {
