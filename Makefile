@@ -3,10 +3,14 @@ PIP := .venv/bin/pip
 
 .PHONY: install test test-all lint run evaluate clean reproduce reproduce-quick
 
+# uv installs the same versions as pip in about half the time (parallel downloads, measured
+# on a clean checkout); pip does it where uv cannot be had.
+UV_INSTALL = $(PIP) install -q uv && .venv/bin/uv pip install -q --python $(PY) --compile-bytecode
+PIP_INSTALL = $(PIP) install -q --upgrade pip && $(PIP) install -q
+
 .venv/.installed: pyproject.toml
 	python3 -m venv .venv
-	$(PIP) install -q --upgrade pip
-	$(PIP) install -q -e ".[test]"
+	$(UV_INSTALL) -e ".[test]" || $(PIP_INSTALL) -e ".[test]"
 	touch $@
 
 install: .venv/.installed
@@ -23,7 +27,7 @@ test: lint
 
 # The W&B extra too, so that the offline W&B logging test runs.
 .venv/.installed-wandb: .venv/.installed
-	$(PIP) install -q -e ".[test,wandb]"
+	$(UV_INSTALL) -e ".[test,wandb]" || $(PIP_INSTALL) -e ".[test,wandb]"
 	touch $@
 
 test-all: lint .venv/.installed-wandb
