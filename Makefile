@@ -10,7 +10,7 @@ PIP_INSTALL = $(PIP) install -q --upgrade pip && $(PIP) install -q
 
 .venv/.installed: pyproject.toml
 	python3 -m venv .venv
-	$(UV_INSTALL) -e ".[test]" || $(PIP_INSTALL) -e ".[test]"
+	$(UV_INSTALL) -e ".[test]" || ($(PIP_INSTALL) -e ".[test]")
 	touch $@
 
 install: .venv/.installed
@@ -27,7 +27,7 @@ test: lint
 
 # The W&B extra too, so that the offline W&B logging test runs.
 .venv/.installed-wandb: .venv/.installed
-	$(UV_INSTALL) -e ".[test,wandb]" || $(PIP_INSTALL) -e ".[test,wandb]"
+	$(UV_INSTALL) -e ".[test,wandb]" || ($(PIP_INSTALL) -e ".[test,wandb]")
 	touch $@
 
 test-all: lint .venv/.installed-wandb
