@@ -105,6 +105,28 @@ def test_non_finite_gradient_skips_the_step():
     assert np.all(np.asarray(updates["w"]) < 0)
 
 
+@pytest.mark.parametrize("distill_steps", [0, 2])
+def test_annealed_step_size_falls_linearly_to_zero(distill_steps):
+    """With a constant gradient Adam's bias-corrected step is −lr·sign(g), so under
+    `anneal_lr` the k-th update is −lr (1 − k/N) over N = distill + gradient steps, and
+    0 from there on; without it every update is −lr."""
+    base = {"total_steps": 4 * 15, "learning_rate": 0.1, "distill_steps": distill_steps}
+    config = apg.APGConfig(anneal_lr=True, **base, **SMALL)
+    total = distill_steps + config.num_updates
+    params = {"w": jnp.ones(2)}
+    for anneal, expected in ((True, [0.1 * (1 - k / total) for k in range(total + 2)]),
+                             (False, [0.1] * (total + 2))):  # fmt: skip
+        tx = apg.make_optimizer(dataclasses.replace(config, anneal_lr=anneal))
+        opt_state = tx.init(params)
+        steps = []
+        for _ in expected:
+            updates, opt_state = tx.update({"w": jnp.array([2.0, -3.0])}, opt_state, params)
+            steps.append(np.asarray(updates["w"]))
+        np.testing.assert_allclose(
+            np.stack(steps), np.outer(np.maximum(expected, 0.0), [-1.0, 1.0]), atol=1e-6
+        )
+
+
 def test_config_is_checked():
     with pytest.raises(ValueError, match=r"APGConfig.window: must be an int >= 1"):
         apg.APGConfig(window=0)
@@ -114,6 +136,8 @@ def test_config_is_checked():
         apg.APGConfig(learning_rate=float("nan"))
     with pytest.raises(ValueError, match=r"APGConfig.distill_steps: must be an int >= 0"):
         apg.APGConfig(distill_steps=-1)
+    with pytest.raises(ValueError, match=r"APGConfig.anneal_lr"):
+        apg.APGConfig(anneal_lr=1)
     for teacher in ("prescient", "nope", 3):  # a bound plans whole episodes: no teacher
         with pytest.raises(ValueError, match=r"APGConfig.teacher: must be a causal"):
             apg.APGConfig(teacher=teacher)

@@ -114,6 +114,9 @@ class APGConfig:
     num_envs: int = 64
     window: int = 16  # cycles per gradient step (truncated back-propagation)
     learning_rate: float = 1e-3
+    # linear decay of the step size to 0 over the distillation and gradient steps (PPO's
+    # `anneal_lr`): the last steps average out the window noise instead of following it
+    anneal_lr: bool = False
     adam_eps: float = 1e-8
     max_grad_norm: float = 1.0
     hidden: int = HIDDEN
@@ -139,7 +142,7 @@ class APGConfig:
                 "teacher",
                 f"must be a causal registered scheme ({', '.join(_causal_names())})",
             )
-        check.bools(("normalize_obs",))
+        check.bools(("normalize_obs", "anneal_lr"))
         check.choice("network", NETWORKS)
         check.unnormalised_tokens()
         if self.prior:
@@ -180,10 +183,13 @@ class TrainState:
 
 
 def make_optimizer(config: APGConfig) -> optax.GradientTransformation:
-    """Adam on the globally clipped gradient; non-finite gradients skip the step."""
+    """Adam on the globally clipped gradient, its step size constant or (`anneal_lr`)
+    decayed linearly to 0 over every step; non-finite gradients skip the step."""
+    lr: Any = config.learning_rate
+    if config.anneal_lr:
+        lr = optax.linear_schedule(lr, 0.0, config.distill_steps + config.num_updates)
     inner = optax.chain(
-        optax.clip_by_global_norm(config.max_grad_norm),
-        optax.adam(config.learning_rate, eps=config.adam_eps),
+        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=config.adam_eps)
     )
     return optax.apply_if_finite(inner, MAX_SKIPPED_STEPS)
 
