@@ -2,7 +2,8 @@
 
     python -m experiments.best_learned [--quick] [--out DIR] [--seed 0]
         [--groups paper T2ms p-1dBW k10] [--seeds 3] [--episodes 1000]
-        [--k10-episodes 300] [--steps 400000] [--distill-steps 0] [--no-bound]
+        [--k10-episodes 300] [--k10-b-max 75 100 150 200] [--steps 400000]
+        [--distill-steps 0] [--anneal-lr] [--no-bound]
 
 For every point of the groups below, `--seeds` APG agents (`agents.APGConfig`, the
 defaults, `--steps` env steps; training seeds `--seed` + i) are trained in one vmapped
@@ -13,12 +14,14 @@ seed − greedy and seed − mpc (mean, 95% CI, verdict), and every scheme's gap
 With `--distill-steps N`, also "apgd": each seed distilled from mpc (`apg.distill`, N
 DAgger steps) then fine-tuned with the analytic gradient for the same `--steps`
 (`APGConfig(distill_steps=N)`, what `sc3jax train --distill-steps N` trains).
+`--anneal-lr` decays every agent's step size linearly to 0 (`APGConfig(anneal_lr=True)`).
 `--no-bound` leaves prescient out (its gap columns are then empty).
 
 Groups (model §5): "paper" B_max ∈ {20, 30, 40, 50, 60, 80, 100} kHz on the paper
 default ("paper100": its 100 kHz point alone); "T2ms" T = 2 ms and "p-1dBW" p = −1 dBW,
 both at 50 kHz; "k10" the K = n = 10 system at B_max ∈ {75, 100, 150, 200} kHz with
-`--k10-episodes` episodes (mpc costs ~25 ms per env-cycle there, experiments/k10.py).
+`--k10-episodes` episodes (mpc costs ~25 ms per env-cycle there, experiments/k10.py) and
+`--k10-b-max` kHz.
 Writes best_learned.{csv,json} to DIR (runs/best_learned).
 """
 
@@ -55,6 +58,9 @@ def _parse(argv: Sequence[str] | None):
             action="store_true",
             help="leave prescient out (no gaps; it dominates the time at K = 10)",
         )
+        p.add_argument("--anneal-lr", action="store_true", help="APGConfig(anneal_lr=True)")
+        p.add_argument("--k10-b-max", type=float, nargs="+", default=None, metavar="KHZ",
+                       help="the k10 group's budgets (default 75 100 150 200)")  # fmt: skip
         for name in FULL:
             p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
 
@@ -65,7 +71,9 @@ def _parse(argv: Sequence[str] | None):
             setattr(args, name, value)
         low = 2 if "episodes" in name else 0 if name == "distill_steps" else 1
         if getattr(args, name) < low:
-            raise SystemExit(f"--{name.replace('_', '-')}: must be >= {low}")
+            setup.usage_error(NAME, f"--{name.replace('_', '-')}: must be >= {low}")
+    if args.k10_b_max is not None and not all(0 < khz < float("inf") for khz in args.k10_b_max):
+        setup.usage_error(NAME, "--k10-b-max: every budget must be a finite number of kHz > 0")
     return args
 
 
@@ -81,11 +89,13 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
 
     spec = GROUPS[name]
     axes = QUICK_AXES[name] if args.quick else spec["axes"]
+    if name == "k10" and args.k10_b_max is not None:
+        axes = {"B_max": tuple(khz * 1e3 for khz in args.k10_b_max)}
     grid = Grid(axes=axes, system=spec.get("system", "paper"))
     points = grid.points()
     scenarios = [grid.scenario(p) for p in points]
     episodes = args.k10_episodes if name == "k10" else args.episodes
-    config = agents.APGConfig(total_steps=args.steps)
+    config = agents.APGConfig(total_steps=args.steps, anneal_lr=args.anneal_lr)
     seeds = args.seeds
     keys = jax.random.split(jax.random.key(args.seed), seeds)
     all_keys = jax.numpy.tile(keys, len(points))
@@ -148,8 +158,8 @@ def _gap(cost: float, bound: float | None) -> float | None:
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    setup.configure_cpu()  # one device per core: `train_many` shards the agents over them
     args = _parse(argv)
+    setup.configure_cpu()  # one device per core: `train_many` shards the agents over them
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
     budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps}

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -60,6 +61,12 @@ def parse_args(
     if add is not None:
         add(p)
     return p.parse_args(None if argv is None else list(argv))
+
+
+def usage_error(script: str, message: str) -> None:
+    """Bad input: one line "script: message" on stderr, exit status 2 (nothing computed)."""
+    print(f"{script}: {message}", file=sys.stderr)
+    raise SystemExit(2)
 
 
 def out_dir(args: argparse.Namespace, name: str) -> Path:

@@ -25,7 +25,6 @@ verdict). Writes transfer.{csv,json} to DIR (runs/transfer).
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -63,21 +62,15 @@ def _parse(argv: Sequence[str] | None):
             setattr(args, name, value)
     for name in ("sensors", "train_at"):
         if any(k < 1 for k in getattr(args, name)):
-            setup_error(f"--{name.replace('_', '-')}: every K must be >= 1")
+            setup.usage_error(NAME, f"--{name.replace('_', '-')}: every K must be >= 1")
     minimum = {"transfer_from": 1, "episodes": 2, "steps": 1, "seeds": 1, "distill_steps": 0,
                "hidden": 1}  # fmt: skip
     for name, low in minimum.items():
         if getattr(args, name) < low:
-            setup_error(f"--{name.replace('_', '-')}: must be >= {low}")
+            setup.usage_error(NAME, f"--{name.replace('_', '-')}: must be >= {low}")
     if not args.khz_per_sensor > 0:
-        setup_error("--khz-per-sensor: must be > 0")
+        setup.usage_error(NAME, "--khz-per-sensor: must be > 0")
     return args
-
-
-def setup_error(message: str) -> None:
-    """One line on stderr, exit status 2 (bad input, nothing computed)."""
-    print(f"transfer: {message}", file=sys.stderr)
-    raise SystemExit(2)
 
 
 def _scenario(num_sensors: int, khz_per_sensor: float):
@@ -164,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     try:
         config, trained = _train(args, budget)
     except ValueError as error:  # the config's own checks (e.g. the teacher), one line
-        setup_error(str(error))
+        setup.usage_error(NAME, str(error))
     rows = [row for K in args.sensors for row in _rows_at(K, args, config, trained, budget)]
     paths = setup.output_paths(out, NAME)
     setup.write_rows_csv(paths["csv"], rows)

@@ -45,7 +45,7 @@ def _parse(argv: Sequence[str] | None):
         if getattr(args, name) is None:
             setattr(args, name, value)
         if getattr(args, name) < 1:
-            raise SystemExit(f"--{name.replace('_', '-')}: must be >= 1")
+            setup.usage_error(NAME, f"--{name.replace('_', '-')}: must be >= 1")
     return args
 
 
@@ -79,8 +79,8 @@ def _final(scenario, configs: dict[str, Any], args) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    setup.configure_cpu(sharded=False)
     args = _parse(argv)
+    setup.configure_cpu(sharded=False)
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
     from sc3jax import paper_scenario

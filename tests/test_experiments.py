@@ -326,12 +326,18 @@ def test_transfer_runs(tmp_path):
     assert (tmp_path / "transfer.csv").stat().st_size > 0
 
 
-def test_transfer_refuses_bad_flags(capsys):
+@pytest.mark.parametrize(
+    "script, argv, flag",
+    [("transfer", ["--sensors", "0"], "--sensors"), ("transfer", ["--seeds", "0"], "--seeds"),
+     ("transfer", ["--khz-per-sensor", "-1"], "--khz-per-sensor"),
+     ("best_learned", ["--k10-episodes", "1"], "--k10-episodes"),
+     ("best_learned", ["--k10-b-max", "75", "nan"], "--k10-b-max"),
+     ("tune_ppo", ["--batches", "0"], "--batches")],
+)  # fmt: skip
+def test_scripts_refuse_bad_flags(capsys, script, argv, flag):
     """Bad sizes exit with status 2 and one line naming the flag, before any training."""
-    module = importlib.import_module("experiments.transfer")
-    for argv, flag in ((["--sensors", "0"], "--sensors"), (["--seeds", "0"], "--seeds"),
-                       (["--khz-per-sensor", "-1"], "--khz-per-sensor")):  # fmt: skip
-        with pytest.raises(SystemExit) as exc:
-            module.main(argv)
-        assert exc.value.code == 2
-        assert capsys.readouterr().err.strip().startswith(f"transfer: {flag}:")
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module(f"experiments.{script}").main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"{script}: {flag}:") and "\n" not in err
