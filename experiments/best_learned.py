@@ -77,6 +77,13 @@ def _parse(argv: Sequence[str] | None):
     return args
 
 
+def group_axes(name: str, args) -> dict[str, tuple[float, ...]]:
+    """The grid axes of group `name`: its own, the quick ones, or `--k10-b-max` (kHz)."""
+    if name == "k10" and args.k10_b_max is not None:
+        return {"B_max": tuple(khz * 1e3 for khz in args.k10_b_max)}
+    return QUICK_AXES[name] if args.quick else GROUPS[name]["axes"]
+
+
 def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]:
     """Train the group's agents (one program), evaluate them and the references."""
     import jax
@@ -88,10 +95,7 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
     from sc3jax.loop.scenario import stack
 
     spec = GROUPS[name]
-    axes = QUICK_AXES[name] if args.quick else spec["axes"]
-    if name == "k10" and args.k10_b_max is not None:
-        axes = {"B_max": tuple(khz * 1e3 for khz in args.k10_b_max)}
-    grid = Grid(axes=axes, system=spec.get("system", "paper"))
+    grid = Grid(axes=group_axes(name, args), system=spec.get("system", "paper"))
     points = grid.points()
     scenarios = [grid.scenario(p) for p in points]
     episodes = args.k10_episodes if name == "k10" else args.episodes

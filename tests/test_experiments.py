@@ -326,6 +326,16 @@ def test_transfer_runs(tmp_path):
     assert (tmp_path / "transfer.csv").stat().st_size > 0
 
 
+def test_best_learned_k10_budgets_replace_the_groups_axes():
+    module = importlib.import_module("experiments.best_learned")
+    cases = (([], module.GROUPS["k10"]["axes"]), (["--quick"], {"B_max": (100e3,)}),
+             (["--k10-b-max", "75", "120.5"], {"B_max": (75e3, 120.5e3)}))  # fmt: skip
+    for argv, expected in cases:
+        assert module.group_axes("k10", module._parse(argv)) == expected
+    paper = module.group_axes("paper", module._parse(["--k10-b-max", "75"]))
+    assert paper == module.GROUPS["paper"]["axes"]  # only the k10 group's budgets
+
+
 @pytest.mark.parametrize(
     "script, argv, flag",
     [("transfer", ["--sensors", "0"], "--sensors"), ("transfer", ["--seeds", "0"], "--seeds"),
