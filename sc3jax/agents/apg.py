@@ -115,7 +115,7 @@ class APGConfig:
     window: int = 16  # cycles per gradient step (truncated back-propagation)
     learning_rate: float = 1e-3
     # linear decay of the step size to 0 over the distillation and gradient steps (PPO's
-    # `anneal_lr`): the last steps average out the window noise instead of following it
+    # `anneal_lr`); off by default: at K = n = 10 it trained no better (README)
     anneal_lr: bool = False
     adam_eps: float = 1e-8
     max_grad_norm: float = 1.0
