@@ -3,7 +3,7 @@
     python -m experiments.best_learned [--quick] [--out DIR] [--seed 0]
         [--groups paper T2ms p-1dBW k10] [--seeds 3] [--episodes 1000]
         [--k10-episodes 300] [--k10-b-max 75 100 150 200] [--steps 400000]
-        [--distill-steps 0] [--anneal-lr] [--no-bound]
+        [--distill-steps 0] [--anneal-lr] [--no-bound] [--reference-cache DIR]
 
 For every point of the groups below, `--seeds` APG agents (`agents.APGConfig`, the
 defaults, `--steps` env steps; training seeds `--seed` + i) are trained in one vmapped
@@ -17,6 +17,13 @@ DAgger steps) then fine-tuned with the analytic gradient for the same `--steps`
 `--anneal-lr` decays every agent's step size linearly to 0 (`APGConfig(anneal_lr=True)`).
 `--no-bound` leaves prescient out (its gap columns are then empty).
 
+The references are evaluated once per point (`evaluation.evaluate_many`: prescient's
+greedy and mpc are its own start episodes) and kept in `--reference-cache` (default
+DIR/references): a rerun with other APG settings on the same points, key and episodes
+reads them back (one file per point, named by a hash of the scenario, schemes, their
+settings, key and episodes; its rows' hash and the versions checked, as a sweep's chunks)
+instead of running the planners again (at K = 10 they are most of the time).
+
 Groups (model §5): "paper" B_max ∈ {20, 30, 40, 50, 60, 80, 100} kHz on the paper
 default ("paper100": its 100 kHz point alone); "T2ms" T = 2 ms and "p-1dBW" p = −1 dBW,
 both at 50 kHz; "k10" the K = n = 10 system at B_max ∈ {75, 100, 150, 200} kHz with
@@ -29,9 +36,10 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
-from experiments import setup
+from experiments import setup, sweeps
 
 NAME = "best_learned"
 GROUPS: dict[str, dict[str, Any]] = {
@@ -59,6 +67,8 @@ def _parse(argv: Sequence[str] | None):
             help="leave prescient out (no gaps; it dominates the time at K = 10)",
         )
         p.add_argument("--anneal-lr", action="store_true", help="APGConfig(anneal_lr=True)")
+        p.add_argument("--reference-cache", default=None, metavar="DIR",
+                       help="the references' results (default OUT/references)")  # fmt: skip
         p.add_argument("--k10-b-max", type=float, nargs="+", default=None, metavar="KHZ",
                        help="the k10 group's budgets (default 75 100 150 200)")  # fmt: skip
         for name in FULL:
@@ -82,6 +92,29 @@ def group_axes(name: str, args) -> dict[str, tuple[float, ...]]:
     if name == "k10" and args.k10_b_max is not None:
         return {"B_max": tuple(khz * 1e3 for khz in args.k10_b_max)}
     return QUICK_AXES[name] if args.quick else GROUPS[name]["axes"]
+
+
+def references(scenario, names: Sequence[str], eval_seed: int, episodes: int,
+               cache: Path) -> tuple[dict[str, Any], bool]:  # fmt: skip
+    """The results of the schemes `names` at one point (`evaluate_many` with key
+    `eval_seed`), read from the file in `cache` that an earlier run with the same settings
+    wrote, else evaluated and written there; and whether they were read."""
+    import jax
+
+    from sc3jax.evaluation import EvalResult, evaluate_many
+    from sc3jax.evaluation.sweep import read_chunk, scheme_settings, write_chunk
+
+    settings = {"scenario": scenario.to_dict(), "schemes": list(names), "eval_seed": eval_seed,
+                "episodes": episodes, "settings": [scheme_settings(n) for n in names]}  # fmt: skip
+    fingerprint = sweeps.settings_hash(settings)
+    path = cache / f"{fingerprint}.json"
+    saved = read_chunk(path, fingerprint)
+    if saved is not None:
+        return {row["scheme"]: EvalResult.from_record(row) for row in saved}, True
+    results = evaluate_many(scenario, names, jax.random.key(eval_seed), episodes)
+    cache.mkdir(parents=True, exist_ok=True)
+    write_chunk(path, fingerprint, [r.to_record() for r in results.values()])
+    return results, False
 
 
 def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]:
@@ -121,11 +154,12 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
             flush=True,
         )
     eval_key = jax.random.key(args.seed + 1)
-    rows = []
+    rows, reused = [], 0
     for i, (point, scenario) in enumerate(zip(points, scenarios, strict=True)):
         evaluated = REFERENCES if args.no_bound else (*REFERENCES, BOUND)
         with setup.Timer() as t:
-            refs = {r: evaluate(scenario, r, eval_key, episodes) for r in evaluated}
+            refs, read = references(scenario, evaluated, args.seed + 1, episodes, args.cache)
+        reused += read
         bound = None if args.no_bound else refs[BOUND].cost_mean
         for r in evaluated:
             rows.append({"group": name, **point, "scheme": r, "cost_mean": refs[r].cost_mean,
@@ -150,9 +184,10 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
             print(f"[{name}] {point}: greedy {refs['greedy'].cost_mean:.4g}, mpc "
                   f"{refs['mpc'].cost_mean:.4g}, prescient {bound}, {label} seeds "
                   f"{[round(r['cost_mean'], 4) for r in rows[-seeds:]]} vs (greedy, mpc) "
-                  f"{verdicts} ({t.seconds:.0f} s references)", flush=True)  # fmt: skip
+                  f"{verdicts} ({t.seconds:.0f} s references{', read back' if read else ''})",
+                  flush=True)  # fmt: skip
     budget[name] = {"points": len(points), "episodes": episodes,
-                    "train_seconds": train_timer.seconds}  # fmt: skip
+                    "train_seconds": train_timer.seconds, "references_read": reused}  # fmt: skip
     return rows
 
 
@@ -166,6 +201,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     setup.configure_cpu()  # one device per core: `train_many` shards the agents over them
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
+    args.cache = Path(args.reference_cache) if args.reference_cache else out / "references"
     budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps}
     rows = [row for name in args.groups for row in _group_rows(name, args, budget)]
     paths = setup.output_paths(out, NAME)

@@ -28,6 +28,24 @@ def batch_mesh() -> Mesh:
     return Mesh(np.array(jax.devices()), (AXIS,))
 
 
+def local_mesh() -> Mesh:
+    """A 1-D mesh over this process's own devices (e.g. both CPU cores after
+    `configure_cpu(devices=2)`), for work that each process does whole."""
+    return Mesh(np.array(jax.local_devices()), (AXIS,))
+
+
+def spread_locally(tree: Any) -> Any:
+    """`pad_leading` to a multiple of this process's device count, then constrain the
+    leading axis over `local_mesh()` (inside a jitted function: XLA then runs each device's
+    slice of the vmapped work there); the tree itself on one device."""
+    mesh = local_mesh()
+    if mesh.size == 1:
+        return tree
+    size = padded_size(jax.tree.leaves(tree)[0].shape[0], mesh)
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    return jax.lax.with_sharding_constraint(pad_leading(tree, size), sharding)
+
+
 def padded_size(size: int, mesh: Mesh) -> int:
     """`size` rounded up to a multiple of the mesh's device count."""
     return math.ceil(size / mesh.size) * mesh.size

@@ -129,6 +129,33 @@ def test_seeds_are_sharded_over_two_devices_and_match_one_device():
         np.testing.assert_allclose(two["eval_cost_seeds"], one["eval_cost_seeds"], rtol=1e-5)
 
 
+_EPISODES_SCRIPT = textwrap.dedent("""
+    import json, sc3jax
+    sc3jax.configure_cpu(devices=2)
+    import jax, numpy as np
+    from sc3jax import devices
+    from sc3jax.evaluation import episode_metrics, evaluate
+    from sc3jax.loop import scenario as sc
+    scenario = sc.paper_scenario(B_max=40e3, horizon=20)
+    key = jax.random.key(4)
+    keys = jax.jit(lambda k: devices.spread_locally(jax.random.split(k, 5)))(key)
+    one_device = jax.jit(lambda s, k: episode_metrics(s, "equal", k, 5)["cost"])
+    print(json.dumps({"shards": [s.data.shape[0] for s in keys.addressable_shards],
+                      "spread": evaluate(scenario, "equal", key, 5).episode_cost.tolist(),
+                      "one": np.asarray(one_device(scenario, key)).tolist()}))
+""")
+
+
+def test_evaluate_splits_the_episodes_over_the_devices_and_plays_the_same_ones():
+    done = subprocess.run([sys.executable, "-c", _EPISODES_SCRIPT], env=_env(),
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["shards"] == [3, 3]  # 5 episodes and a copy of the last, dropped after
+    assert len(out["spread"]) == 5
+    # the same keys (other keys give other initial states: costs apart by far more)
+    np.testing.assert_allclose(out["spread"], out["one"], rtol=1e-5)
+
+
 @pytest.mark.slow  # three interpreters, each compiling the sweep
 def test_a_sweep_as_two_processes_writes_the_csv_of_one_process(tmp_path: Path):
     command = [sys.executable, "-m", "sc3jax", *SWEEP]

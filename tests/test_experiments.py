@@ -336,6 +336,39 @@ def test_best_learned_k10_budgets_replace_the_groups_axes():
     assert paper == module.GROUPS["paper"]["axes"]  # only the k10 group's budgets
 
 
+def test_best_learned_reads_its_references_back_and_recomputes_a_tampered_file(
+    tmp_path, monkeypatch
+):
+    module = importlib.import_module("experiments.best_learned")
+    import numpy as np
+
+    from sc3jax import evaluation, paper_scenario
+
+    scenario = paper_scenario(B_max=40e3, horizon=20)
+    names = ("equal", "sensing")
+    first, read = module.references(scenario, names, 5, 4, tmp_path)
+    assert not read and list(first) == list(names)
+    (path,) = tmp_path.iterdir()
+    real = evaluation.evaluate_many
+    monkeypatch.setattr(evaluation, "evaluate_many", lambda *a: pytest.fail("evaluated again"))
+    again, read = module.references(scenario, names, 5, 4, tmp_path)
+    assert read
+    for name in names:  # what pairs again: every per-episode cost, in its dtype
+        np.testing.assert_array_equal(again[name].episode_cost, first[name].episode_cost)
+        assert again[name].episode_cost.dtype == first[name].episode_cost.dtype
+        assert again[name].to_dict() == first[name].to_dict()
+    monkeypatch.setattr(evaluation, "evaluate_many", real)
+    saved = json.loads(path.read_text())
+    saved["rows"][0]["episode_cost"][0] += 1.0
+    path.write_text(json.dumps(saved))
+    with pytest.warns(UserWarning, match="do not match their hash"):
+        redone, read = module.references(scenario, names, 5, 4, tmp_path)
+    assert not read
+    np.testing.assert_array_equal(redone["equal"].episode_cost, first["equal"].episode_cost)
+    _, read = module.references(scenario, names, 6, 4, tmp_path)  # another key: its own file
+    assert not read and len(list(tmp_path.iterdir())) == 2
+
+
 @pytest.mark.parametrize(
     "script, argv, flag",
     [("transfer", ["--sensors", "0"], "--sensors"), ("transfer", ["--seeds", "0"], "--seeds"),

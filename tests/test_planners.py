@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sc3jax import agents, schemes
-from sc3jax.evaluation import evaluate, paired_difference
+from sc3jax.evaluation import evaluate, evaluate_many, paired_difference
 from sc3jax.evaluation.evaluate import _evaluate_jit, episode_metrics, rollout
 from sc3jax.evaluation.sweep import Grid, run_sweep
 from sc3jax.loop import control, env
@@ -277,6 +277,20 @@ def test_prescient_start_episodes_are_the_start_schemes_own_evaluation():
         alone = episode_metrics(s, own, key, 6)
         np.testing.assert_allclose(starts[name]["cost"], alone["cost"], rtol=1e-5)
         np.testing.assert_array_equal(starts[name]["finite"], alone["finite"])
+
+
+@pytest.mark.slow  # compiles a bound's evaluation with its start, and the start alone
+def test_evaluate_many_takes_a_bounds_start_from_its_episodes():
+    s = _two_sensors(B_max=15e3, horizon=SHORT)
+    bound = prescient_scheme(starts=("equal",), iterations=2, descents=1)
+    key = jax.random.PRNGKey(6)
+    before = _evaluate_jit._cache_size()
+    results = evaluate_many(s, ["equal", bound, "equal"], key, 6)
+    assert _evaluate_jit._cache_size() == before + 1  # equal is not evaluated on its own
+    assert list(results) == ["equal", "prescient"]
+    alone = evaluate(s, "equal", key, 6)
+    np.testing.assert_allclose(results["equal"].episode_cost, alone.episode_cost, rtol=1e-5)
+    assert results["prescient"].cost_mean <= alone.cost_mean
 
 
 @pytest.mark.slow  # compiles greedy and a prescient bound on the paper system

@@ -6,7 +6,11 @@ as *diverged* if the early-termination rule (c_t > cost_threshold for
 derived from the evaluation key alone, so every scheme evaluated with the same
 key sees the same initial states, channel draws and noises. Per-cycle costs
 that are not finite (float32 overflow in a runaway loop) are counted in
-`nonfinite` and never averaged in.
+`nonfinite` and never averaged in. `evaluate` splits the episodes over this process's
+devices (both CPU cores after `configure_cpu(devices=2)`): the same episodes, but a
+planner's per-episode costs can then differ from a one-device run by float rounding (XLA
+vectorises over another batch size; greedy at 100 kHz: ≤ 0.4 % per episode, the mean
+to 4e-5).
 
 One compiled evaluation serves every scheme: a registered name, a `Scheme`
 function, or a `BoundScheme` (a trained agent from `sc3jax.agents.as_scheme`,
@@ -20,16 +24,18 @@ import dataclasses
 import functools
 import os
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sc3jax import devices
 from sc3jax.loop.env import EnvState
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes.episode import run_episode
-from sc3jax.schemes.registry import BoundScheme, Scheme, bind, episode_scheme
+from sc3jax.schemes.registry import BoundScheme, Scheme, bind, episode_scheme, is_non_causal
 
 Array = jax.Array
 
@@ -72,6 +78,7 @@ def episode_metrics(
     key: Array,
     episodes: int,
     with_starts: bool = False,
+    spread: bool = False,
 ) -> dict | tuple[dict, dict[str, dict]]:
     """Per-episode metrics of `episodes` episodes, vmapped (pure; jit/vmap over scenarios).
 
@@ -79,17 +86,21 @@ def episode_metrics(
     key (`schemes.registry.episode_scheme`); every other scheme is the same in all episodes.
     With `with_starts`, returns (metrics, {start scheme name: its metrics}): the episodes a
     non-causal bound's start schemes played while it planned, which are these schemes' own
-    evaluation on the same keys (none for a causal scheme).
+    evaluation on the same keys (none for a causal scheme). With `spread` (under jit, not
+    under a vmap over scenarios), the episodes are split over this process's devices
+    (`devices.spread_locally`): the same keys, so the same episodes, on every core.
     """
     bound = bind(scheme)
     keys = jax.random.split(key, episodes)
+    if spread:
+        keys = devices.spread_locally(keys)
 
     def one(k: Array) -> tuple[dict, dict[str, dict]]:
         played, starts = episode_scheme(bound, k, scenario)
         means = {name: episode_means(*run, scenario) for name, run in starts.items()}
         return rollout(k, scenario, played), means
 
-    metrics, starts = jax.vmap(one)(keys)
+    metrics, starts = devices.first(jax.vmap(one)(keys), episodes)
     return (metrics, starts) if with_starts else metrics
 
 
@@ -134,9 +145,22 @@ class EvalResult:
         d.update(nonfinite=self.nonfinite, expected_cost=self.expected_cost, episodes=self.episodes)
         return d
 
+    def to_record(self) -> dict[str, Any]:
+        """`to_dict` with the scheme and the per-episode costs (a JSON record that
+        `from_record` reads back, e.g. to pair a later evaluation against it)."""
+        return {**self.to_dict(), "scheme": self.scheme, "episode_cost": self.episode_cost.tolist(),
+                "episode_cost_dtype": str(self.episode_cost.dtype)}  # fmt: skip
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any]) -> EvalResult:
+        """The result that `to_record` wrote (a KeyError names a missing field)."""
+        fields = {f.name: record[f.name] for f in dataclasses.fields(cls)}
+        dtype = np.dtype(record["episode_cost_dtype"])
+        return cls(**{**fields, "episode_cost": np.asarray(fields["episode_cost"], dtype)})
+
 
 def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
-    metrics = episode_metrics(scenario, bound, key, episodes)
+    metrics = episode_metrics(scenario, bound, key, episodes, spread=True)
     return summarize(metrics), metrics["cost"]
 
 
@@ -145,8 +169,10 @@ def summarize_with_costs(metrics: dict[str, Array]) -> dict[str, Array]:
     return {**summarize(metrics), "episode_cost": masked_episode_cost(metrics)}
 
 
-def _summary(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
-    metrics, starts = episode_metrics(scenario, bound, key, episodes, with_starts=True)
+def _summary(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
+             spread: bool = False):  # fmt: skip
+    metrics, starts = episode_metrics(scenario, bound, key, episodes, with_starts=True,
+                                      spread=spread)  # fmt: skip
     return summarize_with_costs(metrics), {n: summarize_with_costs(m) for n, m in starts.items()}
 
 
@@ -155,13 +181,16 @@ def masked_episode_cost(metrics: dict[str, Array]) -> Array:
     return jnp.where(metrics["finite"], metrics["cost"], jnp.nan)
 
 
-@functools.partial(jax.jit, static_argnames=("episodes", "stacked"))
+@functools.partial(jax.jit, static_argnames=("episodes", "stacked", "with_starts"))
 def _evaluate_jit(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
-                  stacked: bool):  # fmt: skip
-    """The one compiled evaluation: (summary, per-episode costs) of one scenario, or, when
-    `stacked`, the summaries on every scenario of a leading axis (same draws at each)."""
+                  stacked: bool, with_starts: bool = False):  # fmt: skip
+    """The one compiled evaluation: (summary, per-episode costs) of one scenario; with
+    `with_starts`, (summary with costs, {start: summary with costs}) of one scenario; when
+    `stacked`, the latter on every scenario of a leading axis (same draws at each)."""
     if stacked:
         return jax.vmap(_summary, in_axes=(0, None, None, None))(scenario, bound, key, episodes)
+    if with_starts:
+        return _summary(scenario, bound, key, episodes, spread=True)
     return _summary_and_costs(scenario, bound, key, episodes)
 
 
@@ -250,6 +279,38 @@ def evaluate(
     bound = bind(scheme, name)
     summary, episode_cost = _evaluate_jit(scenario, bound, key, episodes, False)
     return _result(bound.name, summary, episode_cost, episodes)
+
+
+def evaluate_many(
+    scenario: Scenario,
+    schemes: Sequence[str | Scheme | BoundScheme],
+    key: Array,
+    episodes: int = 1000,
+) -> dict[str, EvalResult]:
+    """`evaluate` of several schemes on the same episodes, each computed once: a non-causal
+    bound first, and a scheme it starts from (prescient's greedy and mpc) taken from the
+    episodes that start played while the bound planned, its own evaluation on the same keys
+    (as in a sweep), so a planner is not run twice.
+
+    Args:
+      scenario: an unbatched scenario.
+      schemes: registered names, `Scheme` functions or `BoundScheme`s.
+      key: evaluation key (the same draws for every scheme).
+      episodes: number of episodes (>= 2).
+
+    Returns:
+      {scheme name: its `EvalResult`}, in the order of `schemes`.
+    """
+    check_episodes(episodes, scenario)
+    requested = [bind(scheme) for scheme in schemes]
+    results: dict[str, EvalResult] = {}
+    for entry in sorted(requested, key=lambda e: not is_non_causal(e)):  # bounds first
+        if entry.name in results:
+            continue
+        summary, starts = _evaluate_jit(scenario, entry, key, episodes, False, True)
+        for name, found in {entry.name: summary, **starts}.items():
+            results.setdefault(name, _result(name, found, found["episode_cost"], episodes))
+    return {entry.name: results[entry.name] for entry in requested}
 
 
 def evaluate_timed(

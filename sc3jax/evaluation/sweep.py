@@ -227,7 +227,7 @@ def run_sweep(
                "episodes": episodes, "chunk_size": chunk_size,
                "drl": getattr(drl, "settings", None)}  # fmt: skip
     family_settings = {n: s for n in schemes
-                       if n not in learned and (s := _family_settings(n)) is not None}  # fmt: skip
+                       if n not in learned and (s := scheme_settings(n)) is not None}  # fmt: skip
     if family_settings:  # a family's defaults (e.g. prescient's descents) change its rows
         payload["family_settings"] = family_settings
     fingerprint = _fingerprint(payload)
@@ -341,7 +341,7 @@ def _add_paired(rows: list[dict], costs: dict[str, np.ndarray], reference: str) 
                    verdict=paired_verdict(mean, ci))  # fmt: skip
 
 
-def _family_settings(name: str) -> dict | None:
+def scheme_settings(name: str) -> dict | None:
     """The settings of a family member (`mpc`, `prescient`: dataclasses), else None."""
     if name == "drl":
         return None
