@@ -38,7 +38,7 @@ AXES = {"cost_vs_bmax": ["B_max"], "state_input_cost": ["B_max"], "throughput": 
 MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGURES,
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
            "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
-           "transfer", "profile_floor")  # fmt: skip
+           "transfer", "profile_floor", "bench_evaluate")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -307,6 +307,16 @@ def test_benchmarks_run(capsys):
     assert "µs/cycle" in out and "equal: cost" in out and "seed 0: eval cost" in out
 
 
+@pytest.mark.slow  # two interpreters, each compiling an evaluation
+def test_bench_evaluate_runs_on_one_device_and_on_two(tmp_path):
+    payload = importlib.import_module("experiments.bench_evaluate").main(
+        ["--system", "paper", "--scheme", "equal", "--episodes", "5", "--out", str(tmp_path)]
+    )  # fmt: skip
+    assert [run["devices"] for run in payload["runs"]] == [1, 2]
+    assert payload["max_relative_gap"] < 1e-5  # the same episodes (equal has no optimiser)
+    assert json.loads((tmp_path / "bench_evaluate.json").read_text())["speedup"] > 0
+
+
 @pytest.mark.slow
 def test_transfer_runs(tmp_path):
     """The token-policy transfer script at tiny sizes: one agent trained at K = 3, the
@@ -375,7 +385,8 @@ def test_best_learned_reads_its_references_back_and_recomputes_a_tampered_file(
      ("transfer", ["--khz-per-sensor", "-1"], "--khz-per-sensor"),
      ("best_learned", ["--k10-episodes", "1"], "--k10-episodes"),
      ("best_learned", ["--k10-b-max", "75", "nan"], "--k10-b-max"),
-     ("tune_ppo", ["--batches", "0"], "--batches")],
+     ("tune_ppo", ["--batches", "0"], "--batches"),
+     ("bench_evaluate", ["--devices", "1"], "--devices")],
 )  # fmt: skip
 def test_scripts_refuse_bad_flags(capsys, script, argv, flag):
     """Bad sizes exit with status 2 and one line naming the flag, before any training."""
