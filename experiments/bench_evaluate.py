@@ -1,5 +1,5 @@
 """One evaluation on one CPU device against the same evaluation split over several (model §7:
-`evaluate` splits its episodes over the process's devices).
+`evaluate(..., split_episodes=True)` splits its episodes over the process's devices).
 
     .venv/bin/python -m experiments.bench_evaluate [--system k10] [--b-max 100]
         [--scheme mpc] [--episodes 64] [--devices 2] [--out DIR]
@@ -58,7 +58,7 @@ def _worker(args: argparse.Namespace) -> None:
 
     scenario = paper_scenario(system=args.system, B_max=args.b_max * 1e3)
     result, compile_s, run_s = evaluate_timed(scenario, args.scheme, jax.random.key(0),
-                                              args.episodes)  # fmt: skip
+                                              args.episodes, split_episodes=True)  # fmt: skip
     print(json.dumps({"devices": len(jax.local_devices()), "compile_s": compile_s,
                       "run_s": run_s, "cost_mean": result.cost_mean,
                       "episode_cost": result.episode_cost.tolist()}))  # fmt: skip

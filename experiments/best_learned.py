@@ -17,7 +17,8 @@ DAgger steps) then fine-tuned with the analytic gradient for the same `--steps`
 `--anneal-lr` decays every agent's step size linearly to 0 (`APGConfig(anneal_lr=True)`).
 `--no-bound` leaves prescient out (its gap columns are then empty).
 
-The references are evaluated once per point (`evaluation.evaluate_many`: prescient's
+Every evaluation splits its episodes over the CPU cores (`split_episodes=True`). The
+references are evaluated once per point (`evaluation.evaluate_many`: prescient's
 greedy and mpc are its own start episodes) and kept in `--reference-cache` (default
 DIR/references): a rerun with other APG settings on the same points, key and episodes
 reads them back (one file per point, named by a hash of the scenario, schemes, their
@@ -111,7 +112,8 @@ def references(scenario, names: Sequence[str], eval_seed: int, episodes: int,
     saved = read_chunk(path, fingerprint)
     if saved is not None:
         return {row["scheme"]: EvalResult.from_record(row) for row in saved}, True
-    results = evaluate_many(scenario, names, jax.random.key(eval_seed), episodes)
+    results = evaluate_many(scenario, names, jax.random.key(eval_seed), episodes,
+                            split_episodes=True)  # fmt: skip
     cache.mkdir(parents=True, exist_ok=True)
     write_chunk(path, fingerprint, [r.to_record() for r in results.values()])
     return results, False
@@ -170,7 +172,7 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
             for j in range(seeds):
                 state = agents.select_agent(trained, i * seeds + j)
                 scheme = agents.as_scheme(state, config, f"{label}_seed{j}")
-                result = evaluate(scenario, scheme, eval_key, episodes)
+                result = evaluate(scenario, scheme, eval_key, episodes, split_episodes=True)
                 row = {"group": name, **point, "scheme": f"{label}_seed{j}",
                        "cost_mean": result.cost_mean, "cost_ci95": result.cost_ci95,
                        "diverged": result.diverged, "episodes": episodes,

@@ -140,8 +140,9 @@ _EPISODES_SCRIPT = textwrap.dedent("""
     key = jax.random.key(4)
     keys = jax.jit(lambda k: devices.spread_locally(jax.random.split(k, 5)))(key)
     one_device = jax.jit(lambda s, k: episode_metrics(s, "equal", k, 5)["cost"])
+    split = evaluate(scenario, "equal", key, 5, split_episodes=True)
     print(json.dumps({"shards": [s.data.shape[0] for s in keys.addressable_shards],
-                      "spread": evaluate(scenario, "equal", key, 5).episode_cost.tolist(),
+                      "spread": split.episode_cost.tolist(),
                       "one": np.asarray(one_device(scenario, key)).tolist()}))
 """)
 

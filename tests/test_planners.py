@@ -301,13 +301,14 @@ def test_sweep_reads_a_bounds_starts_from_its_episodes(tmp_path):
     rows = run_sweep(grid, names, tmp_path, episodes=6, chunk_size=2, progress=False)
     assert _evaluate_jit._cache_size() == before + 2  # greedy is not evaluated on its own
     assert [r["scheme"] for r in rows] == [n for n in names for _ in range(2)]
-    # greedy swept alone: the same batching of the same points, so the same numbers (an
-    # unbatched `evaluate` differs at float32 rounding, and greedy's shares, the argmin of
-    # a flat objective, move by ~sqrt(eps): 1e-4 relative in the cost on jax 0.10)
+    # greedy swept alone: the same points and episodes in another compiled program (the
+    # bound's holds greedy as a start), so float32 rounding differs, and greedy's shares, the
+    # argmin of a flat objective, move by ~sqrt(eps): 1e-4 relative in the cost on jax 0.10
+    # (3.6e-5 measured on jax 0.10.2)
     alone = run_sweep(grid, ["greedy"], tmp_path / "alone", episodes=6, chunk_size=2,
                       progress=False)  # fmt: skip
     for row, own in zip([r for r in rows if r["scheme"] == "greedy"], alone, strict=True):
-        np.testing.assert_allclose(row["cost_mean"], own["cost_mean"], rtol=1e-6)
+        np.testing.assert_allclose(row["cost_mean"], own["cost_mean"], rtol=1e-4)
         assert row["verdict"] == "ties" and row["diff_mean"] == 0.0
 
 

@@ -6,11 +6,11 @@ as *diverged* if the early-termination rule (c_t > cost_threshold for
 derived from the evaluation key alone, so every scheme evaluated with the same
 key sees the same initial states, channel draws and noises. Per-cycle costs
 that are not finite (float32 overflow in a runaway loop) are counted in
-`nonfinite` and never averaged in. `evaluate` splits the episodes over this process's
-devices (both CPU cores after `configure_cpu(devices=2)`): the same episodes, but a
-planner's per-episode costs can then differ from a one-device run by float rounding (XLA
-vectorises over another batch size; greedy at 100 kHz: ≤ 0.4 % per episode, the mean
-to 4e-5).
+`nonfinite` and never averaged in. `evaluate(..., split_episodes=True)` splits the
+episodes over this process's devices (both CPU cores after `configure_cpu(devices=2)`):
+the same episodes, but a planner's per-episode costs can then differ from a one-device
+run by float rounding (XLA vectorises over another batch size; greedy at 100 kHz: ≤ 0.4 %
+per episode, the mean to 4e-5).
 
 One compiled evaluation serves every scheme: a registered name, a `Scheme`
 function, or a `BoundScheme` (a trained agent from `sc3jax.agents.as_scheme`,
@@ -159,8 +159,9 @@ class EvalResult:
         return cls(**{**fields, "episode_cost": np.asarray(fields["episode_cost"], dtype)})
 
 
-def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int):
-    metrics = episode_metrics(scenario, bound, key, episodes, spread=True)
+def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
+                       spread: bool = False):  # fmt: skip
+    metrics = episode_metrics(scenario, bound, key, episodes, spread=spread)
     return summarize(metrics), metrics["cost"]
 
 
@@ -181,17 +182,18 @@ def masked_episode_cost(metrics: dict[str, Array]) -> Array:
     return jnp.where(metrics["finite"], metrics["cost"], jnp.nan)
 
 
-@functools.partial(jax.jit, static_argnames=("episodes", "stacked", "with_starts"))
+@functools.partial(jax.jit, static_argnames=("episodes", "stacked", "with_starts", "spread"))
 def _evaluate_jit(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
-                  stacked: bool, with_starts: bool = False):  # fmt: skip
+                  stacked: bool, with_starts: bool = False, spread: bool = False):  # fmt: skip
     """The one compiled evaluation: (summary, per-episode costs) of one scenario; with
     `with_starts`, (summary with costs, {start: summary with costs}) of one scenario; when
-    `stacked`, the latter on every scenario of a leading axis (same draws at each)."""
+    `stacked`, the latter on every scenario of a leading axis (same draws at each); with
+    `spread` (unstacked), the episodes split over this process's devices."""
     if stacked:
         return jax.vmap(_summary, in_axes=(0, None, None, None))(scenario, bound, key, episodes)
     if with_starts:
-        return _summary(scenario, bound, key, episodes, spread=True)
-    return _summary_and_costs(scenario, bound, key, episodes)
+        return _summary(scenario, bound, key, episodes, spread=spread)
+    return _summary_and_costs(scenario, bound, key, episodes, spread=spread)
 
 
 def check_episodes(episodes: int, scenario: Scenario | None = None, points: int = 1) -> None:
@@ -261,6 +263,7 @@ def evaluate(
     key: Array,
     episodes: int = 1000,
     name: str = "",
+    split_episodes: bool = False,
 ) -> EvalResult:
     """Evaluate one scheme over `episodes` full-horizon episodes on common random numbers.
 
@@ -271,13 +274,18 @@ def evaluate(
       key: evaluation key; the same key gives every scheme the same random draws.
       episodes: number of episodes (>= 2).
       name: label of the result (default: the scheme's name).
+      split_episodes: split the episodes over this process's devices (e.g. both CPU cores
+        after `configure_cpu(devices=2)`; the same episodes, a planner's costs equal to
+        float rounding). Off by default: a run's numbers then do not depend on how many
+        devices each process has (2 processes of 1 device write what 1 of 2 writes).
 
     Returns:
       An `EvalResult` (means over finite episodes, 95% CI, diverged fraction, ...).
     """
     check_episodes(episodes, scenario)
     bound = bind(scheme, name)
-    summary, episode_cost = _evaluate_jit(scenario, bound, key, episodes, False)
+    summary, episode_cost = _evaluate_jit(scenario, bound, key, episodes, False,
+                                          spread=split_episodes)  # fmt: skip
     return _result(bound.name, summary, episode_cost, episodes)
 
 
@@ -286,6 +294,7 @@ def evaluate_many(
     schemes: Sequence[str | Scheme | BoundScheme],
     key: Array,
     episodes: int = 1000,
+    split_episodes: bool = False,
 ) -> dict[str, EvalResult]:
     """`evaluate` of several schemes on the same episodes, each computed once: a non-causal
     bound first, and a scheme it starts from (prescient's greedy and mpc) taken from the
@@ -297,6 +306,7 @@ def evaluate_many(
       schemes: registered names, `Scheme` functions or `BoundScheme`s.
       key: evaluation key (the same draws for every scheme).
       episodes: number of episodes (>= 2).
+      split_episodes: as in `evaluate`.
 
     Returns:
       {scheme name: its `EvalResult`}, in the order of `schemes`.
@@ -307,7 +317,8 @@ def evaluate_many(
     for entry in sorted(requested, key=lambda e: not is_non_causal(e)):  # bounds first
         if entry.name in results:
             continue
-        summary, starts = _evaluate_jit(scenario, entry, key, episodes, False, True)
+        summary, starts = _evaluate_jit(scenario, entry, key, episodes, False, True,
+                                        split_episodes)  # fmt: skip
         for name, found in {entry.name: summary, **starts}.items():
             results.setdefault(name, _result(name, found, found["episode_cost"], episodes))
     return {entry.name: results[entry.name] for entry in requested}
@@ -319,6 +330,7 @@ def evaluate_timed(
     key: Array,
     episodes: int = 1000,
     name: str = "",
+    split_episodes: bool = False,
 ) -> tuple[EvalResult, float, float]:
     """`evaluate`, compiled ahead of time: (result, compile seconds, run seconds), so that a
     scheme's time per cycle (run seconds / (episodes · horizon), all episodes vmapped) is
@@ -326,7 +338,8 @@ def evaluate_timed(
     check_episodes(episodes, scenario)
     bound = bind(scheme, name)
     start = time.perf_counter()
-    compiled = _evaluate_jit.lower(scenario, bound, key, episodes=episodes, stacked=False).compile()
+    compiled = _evaluate_jit.lower(scenario, bound, key, episodes=episodes, stacked=False,
+                                   spread=split_episodes).compile()  # fmt: skip
     compiled_at = time.perf_counter()
     summary, episode_cost = jax.block_until_ready(compiled(scenario, bound, key))
     done = time.perf_counter()
