@@ -147,6 +147,7 @@ _EPISODES_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # a fresh 2-device interpreter compiling two evaluations (~20 s)
 def test_evaluate_splits_the_episodes_over_the_devices_and_plays_the_same_ones():
     done = subprocess.run([sys.executable, "-c", _EPISODES_SCRIPT], env=_env(),
                           capture_output=True, text=True, check=True)  # fmt: skip
