@@ -83,6 +83,12 @@ def _parse(argv: Sequence[str] | None):
         low = 2 if "episodes" in name else 0 if name == "distill_steps" else 1
         if getattr(args, name) < low:
             setup.usage_error(NAME, f"--{name.replace('_', '-')}: must be >= {low}")
+    if (
+        args.reference_cache
+        and Path(args.reference_cache).exists()
+        and not Path(args.reference_cache).is_dir()
+    ):
+        setup.usage_error(NAME, f"--reference-cache: {args.reference_cache} is not a directory")
     if args.k10_b_max is not None and not all(0 < khz < float("inf") for khz in args.k10_b_max):
         setup.usage_error(NAME, "--k10-b-max: every budget must be a finite number of kHz > 0")
     return args
