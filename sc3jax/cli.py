@@ -606,11 +606,14 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def _number_or_text(text: str) -> Any:
-    """A str-typed config field's value: a number if it parses as one (ent_coef="0.1")."""
-    try:
-        return float(text)
-    except ValueError:
-        return text
+    """A str-typed config field's value: a number if it parses as one (ent_coef="0.1"), an
+    int if it is one (a flag shared by an int field)."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def _add_agent_args(p: argparse.ArgumentParser) -> None:
@@ -632,16 +635,22 @@ def _add_agent_args(p: argparse.ArgumentParser) -> None:
         for field in dataclasses.fields(spec.config_type):
             owners.setdefault(field.name, []).append((spec.name, field.default))
     for name, entries in owners.items():
-        default = entries[0][1]
+        # a flag several agents share takes their common type; where their types differ
+        # (--ent-coef: PPO's float, SAC's "auto") a number or a word, which the chosen
+        # agent's config then checks
+        types = {type(default) for _, default in entries}
         shown = ", ".join(f"{agent}: {value!r}" for agent, value in entries)
         flag = "--" + name.replace("_", "-")
         kwargs: dict[str, Any] = {"dest": _FIELD_DEST + name, "default": None,
                                   "help": f"default {shown}"}  # fmt: skip
-        if isinstance(default, bool):
+        if types == {bool}:
             kwargs["action"] = argparse.BooleanOptionalAction
+        elif len(types) == 1:
+            (kind,) = types
+            kwargs["type"] = {int: int, float: float}.get(kind, _number_or_text)
+            kwargs["metavar"] = kind.__name__.upper()
         else:
-            kwargs["type"] = {int: int, float: float}.get(type(default), _number_or_text)
-            kwargs["metavar"] = type(default).__name__.upper()
+            kwargs["type"], kwargs["metavar"] = _number_or_text, "VALUE"
         group.add_argument(flag, **kwargs)
 
 

@@ -140,16 +140,20 @@ def test_agent_flags_build_the_config():
     assert _agent_config(args).target_entropy == "auto"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="package bug: a flag shared by several agents takes the first agent's type "
-    "(--ent-coef: PPO's float), so SAC's documented --ent-coef auto is rejected by argparse",
-)
 def test_sac_ent_coef_auto_flag():
+    """A flag shared by agents whose fields differ in type (--ent-coef: PPO's float, SAC's
+    "auto") takes a number or a word; the chosen agent's config checks it."""
     from sc3jax.cli import _agent_config
 
     args = build_parser().parse_args(["train", "--algo", "sac", "--ent-coef", "auto"])
     assert _agent_config(args).ent_coef == "auto"
+    args = build_parser().parse_args(["train", "--algo", "sac", "--ent-coef", "0.2"])
+    assert _agent_config(args).ent_coef == 0.2
+    args = build_parser().parse_args(["train", "--algo", "ppo", "--ent-coef", "0.01"])
+    assert _agent_config(args).ent_coef == 0.01
+    args = build_parser().parse_args(["train", "--algo", "ppo", "--ent-coef", "auto"])
+    with pytest.raises(ValueError, match="ent_coef"):
+        _agent_config(args)
 
 
 # --------------------------------------------------------------------------- compile cache

@@ -10,8 +10,9 @@ import pytest
 from sc3jax import agents, schemes
 from sc3jax.agents import ppo
 from sc3jax.evaluation import RESULT_KEYS, evaluate, pooled
-from sc3jax.evaluation.evaluate import _evaluate_jit
+from sc3jax.evaluation.evaluate import _evaluate_jit, evaluate_many, evaluate_timed
 from sc3jax.loop.scenario import paper_scenario
+from sc3jax.schemes import bind
 
 EPISODES = 64  # as tests/test_sweep.py and tests/test_cli.py: shared compilations
 
@@ -158,20 +159,22 @@ def test_sac_agent_as_bound_scheme_equals_its_plain_scheme(scenario):
     assert np.ptp(bound.bandwidth_share) > 0.05
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="package bug: BoundScheme.name is a static pytree field and evaluate() passes the "
-    "label into the jitted call, so every new label (drl_seed0, drl_seed1, ...) recompiles",
-)
 def test_labels_do_not_recompile(scenario):
     """`sc3jax train` labels each seed's evaluation (name=f"drl_seed{i}"): a label must not
-    make a new compiled evaluation."""
+    make a new compiled evaluation (the name is a static field of the bound scheme), in
+    `evaluate`, `evaluate_many` or `evaluate_timed`; the results carry the labels."""
     key = jax.random.PRNGKey(0)
-    evaluate(scenario, "equal", key, episodes=EPISODES)
+    first = evaluate(scenario, "equal", key, episodes=EPISODES)
     before = _evaluate_jit._cache_size()
     r = evaluate(scenario, "equal", key, episodes=EPISODES, name="equal_seed0")
-    assert r.scheme == "equal_seed0"
+    assert r.scheme == "equal_seed0" and r.cost_mean == first.cost_mean
+    timed, _, _ = evaluate_timed(scenario, "equal", key, EPISODES, name="equal_seed1")
+    assert timed.scheme == "equal_seed1" and timed.cost_mean == first.cost_mean
     assert _evaluate_jit._cache_size() == before
+    many = evaluate_many(scenario, [bind("equal", "a")], key, EPISODES)
+    size = _evaluate_jit._cache_size()
+    assert list(evaluate_many(scenario, [bind("equal", "b")], key, EPISODES)) == ["b"]
+    assert list(many) == ["a"] and _evaluate_jit._cache_size() == size
 
 
 @pytest.mark.slow  # compiles mpc's stacked evaluation

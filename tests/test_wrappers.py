@@ -226,11 +226,6 @@ def test_agent_step_is_cached():
         wrappers.agent_step("discrete")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="package bug: wrappers.agent_step is a bare functools.cache, so equal arguments "
-    "spelled differently (positional / keyword / default) give different function objects",
-)
 def test_agent_step_is_cached_whatever_the_spelling():
     assert wrappers.agent_step() is wrappers.agent_step("allocation")
     assert wrappers.agent_step("allocation", True) is wrappers.agent_step(

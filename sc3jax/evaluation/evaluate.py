@@ -182,6 +182,12 @@ def masked_episode_cost(metrics: dict[str, Array]) -> Array:
     return jnp.where(metrics["finite"], metrics["cost"], jnp.nan)
 
 
+def _unlabelled(bound: BoundScheme) -> BoundScheme:
+    """`bound` without its label: the name is a static field of the pytree, so each label
+    (drl_seed0, drl_seed1, ...) would otherwise compile the evaluation again."""
+    return bound.replace(name="")
+
+
 @functools.partial(jax.jit, static_argnames=("episodes", "stacked", "with_starts", "spread"))
 def _evaluate_jit(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
                   stacked: bool, with_starts: bool = False, spread: bool = False):  # fmt: skip
@@ -284,7 +290,7 @@ def evaluate(
     """
     check_episodes(episodes, scenario)
     bound = bind(scheme, name)
-    summary, episode_cost = _evaluate_jit(scenario, bound, key, episodes, False,
+    summary, episode_cost = _evaluate_jit(scenario, _unlabelled(bound), key, episodes, False,
                                           spread=split_episodes)  # fmt: skip
     return _result(bound.name, summary, episode_cost, episodes)
 
@@ -317,7 +323,7 @@ def evaluate_many(
     for entry in sorted(requested, key=lambda e: not is_non_causal(e)):  # bounds first
         if entry.name in results:
             continue
-        summary, starts = _evaluate_jit(scenario, entry, key, episodes, False, True,
+        summary, starts = _evaluate_jit(scenario, _unlabelled(entry), key, episodes, False, True,
                                         split_episodes)  # fmt: skip
         for name, found in {entry.name: summary, **starts}.items():
             results.setdefault(name, _result(name, found, found["episode_cost"], episodes))
@@ -338,10 +344,10 @@ def evaluate_timed(
     check_episodes(episodes, scenario)
     bound = bind(scheme, name)
     start = time.perf_counter()
-    compiled = _evaluate_jit.lower(scenario, bound, key, episodes=episodes, stacked=False,
-                                   spread=split_episodes).compile()  # fmt: skip
+    compiled = _evaluate_jit.lower(scenario, _unlabelled(bound), key, episodes=episodes,
+                                   stacked=False, spread=split_episodes).compile()  # fmt: skip
     compiled_at = time.perf_counter()
-    summary, episode_cost = jax.block_until_ready(compiled(scenario, bound, key))
+    summary, episode_cost = jax.block_until_ready(compiled(scenario, _unlabelled(bound), key))
     done = time.perf_counter()
     result = _result(bound.name, summary, episode_cost, episodes)
     return result, compiled_at - start, done - compiled_at
@@ -371,7 +377,7 @@ def evaluate_stacked(
     single = scenarios.Phi.shape[0] == 1
     if single:  # two copies, one kept: see `MIN_STACK`
         scenarios = jax.tree.map(lambda a: jnp.concatenate([a] * MIN_STACK), scenarios)
-    summary, starts = _evaluate_jit(scenarios, bind(scheme), key, episodes, True)
+    summary, starts = _evaluate_jit(scenarios, _unlabelled(bind(scheme)), key, episodes, True)
     if single:
         summary, starts = jax.tree.map(lambda a: a[:1], (summary, starts))
     return (summary, starts) if with_starts else summary

@@ -155,18 +155,27 @@ def vmap_auto_reset(step: StepFn) -> StepFn:
     return step_auto
 
 
-@functools.cache
 def agent_step(action: str = "allocation", auto_reset: bool = False) -> StepFn:
     """The step of an agent with action type `action` (see `ACTION_MAPS`), optionally
-    auto-resetting; the same function object for the same arguments (cached)."""
+    auto-resetting; the same function object for the same arguments however they are
+    spelled (positional, keyword, default), so a jitted caller compiles it once."""
+    return _agent_step(action, bool(auto_reset))
+
+
+@functools.cache
+def _agent_step(action: str, auto_reset: bool) -> StepFn:
     step = with_action_map(get_action_map(action))
     return with_auto_reset(step) if auto_reset else step
 
 
-@functools.cache
 def vmapped_agent_step(action: str = "allocation") -> StepFn:
     """The auto-resetting step of an agent over a batch of environments
     (`vmap_auto_reset`): what the trainers' rollouts call; cached like `agent_step`."""
+    return _vmapped_agent_step(action)
+
+
+@functools.cache
+def _vmapped_agent_step(action: str) -> StepFn:
     return vmap_auto_reset(with_action_map(get_action_map(action)))
 
 
