@@ -92,12 +92,10 @@ def test_round_trip(tmp_path, scenario, obs, algo):
     assert np.ptp(a) > 0.1  # the perturbed actor acts non-trivially
 
 
-@pytest.mark.slow  # a vmapped template, op by op
+@pytest.mark.slow  # a vmapped initialisation, op by op
 def test_seed_batch_round_trip(tmp_path, scenario, obs):
     config = CONFIGS["ppo"]
     spec = agents.spec_of(config)
-    # built as `checkpoint.load` builds its template (vmap over split legacy keys, op by op),
-    # so that load reuses the compiled operations
     keys = jax.random.split(jax.random.PRNGKey(2), 2)
     batch = _perturbed(jax.vmap(lambda k: spec.init_state(k, scenario, config))(keys), 2)
     assert agents.num_agents(batch) == 2

@@ -18,6 +18,7 @@ directly) and 2 (no hashes) still load.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import warnings
@@ -119,6 +120,17 @@ def _read_json(path: Path) -> Any:
         raise ValueError(f"checkpoint file {path}: unreadable ({err})") from err
 
 
+def _template(spec: Any, scenario: Scenario, *, config: Any, batch: int) -> Any:
+    """A fresh train state (a batch of `batch` when > 0) with a raw key: only its structure
+    and shapes are used (`load` traces it under `jax.eval_shape`; run op by op, a token
+    network's initialisation took seconds)."""
+    key = jax.random.PRNGKey(0)
+    if batch:
+        keys = jax.random.split(key, batch)
+        return with_raw_key(jax.vmap(lambda k: spec.init_state(k, scenario, config))(keys))
+    return with_raw_key(spec.init_state(key, scenario, config))
+
+
 def load(path: str | Path) -> tuple[Any, Any, Scenario]:
     """Read a checkpoint written by `save`.
 
@@ -144,13 +156,8 @@ def load(path: str | Path) -> tuple[Any, Any, Scenario]:
         raise ValueError(f"checkpoint file {path / CONFIG_FILE}: not an agent config "
                          f"({err!r})") from err  # fmt: skip
     scenario = Scenario.from_json(path / SCENARIO_FILE)
-    key = jax.random.PRNGKey(0)
-    if meta["batch"]:
-        keys = jax.random.split(key, meta["batch"])
-        template = jax.vmap(lambda k: spec.init_state(k, scenario, config))(keys)
-    else:
-        template = spec.init_state(key, scenario, config)
-    template = with_raw_key(template)
+    template = jax.eval_shape(functools.partial(_template, spec, config=config,
+                                                batch=int(meta["batch"])), scenario)  # fmt: skip
     try:
         state = serialization.from_bytes(template, (path / STATE_FILE).read_bytes())
     except Exception as err:  # msgpack and flax raise many types for malformed bytes
