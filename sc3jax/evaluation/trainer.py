@@ -155,7 +155,8 @@ def train_in_segments(
     start = devices.primary_json(manager.latest_step() if primary and resume else None)
     # a fresh run starts where `train` does; a resumed one restores into a template
     first = spec.first_state if start is None else spec.init_state
-    init = jax.jit(jax.vmap(lambda k, s: first(k, s, config)))
+    init = jax.jit(jax.vmap(lambda k, s: first(k, s, config)),
+                   compiler_options=compiler_options or None)  # fmt: skip
     state = init(devices.spread(keys, mesh), scenarios)
     history: dict[str, Any] = {"records": 0, "metrics": {}, "curve": [], "best": None}
     if start is not None:
