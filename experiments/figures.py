@@ -13,7 +13,10 @@ the base scenario (`Scenario.to_dict()`).
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import json
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -42,13 +45,119 @@ def _finish(
     name: str,
     result: sweeps.SweepResult,
     spec: sweeps.SweepSpec,
+    merged: Merged | None = None,
 ) -> dict[str, Any]:
-    """Write CSV and JSON (sweep config, run info, base scenario); the run's config."""
+    """Write CSV and JSON (sweep config, run info, base scenario, what `merged` added); the
+    run's config."""
     config = {**sweeps.sweep_config(result, spec),
               **clock.info(args.quick, sweeps.figure_budget(args, spec))}  # fmt: skip
-    sweeps.write_outputs(setup.output_paths(out, name), name, result.rows, config,
+    rows = result.rows
+    if merged is not None:
+        rows = merged.rows_with(result.rows)
+        config["merged"] = merged.record(result.rows)
+    sweeps.write_outputs(setup.output_paths(out, name), name, rows, config,
                          spec.base_scenario())  # fmt: skip
     return config
+
+
+#: Relative agreement of a scheme's mean cost in both runs of `--merge` (the same episodes
+#: give the same costs up to float rounding; other draws differ by about the CI, ≥ 1e-2).
+MERGE_RTOL = 1e-4
+
+
+def _usage(fig_name: str, message: str) -> None:
+    setup.usage_error(fig_name, f"--merge: {message}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Merged:
+    """The rows of a cost figure written earlier (`--merge CSV`, its JSON beside), checked
+    to be of the same figure, grid, episodes, evaluation seed and base scenario, so that a
+    run of a few schemes (e.g. `--schemes apg greedy`) completes it without running its
+    planners again; a scheme in both must agree (`check_shared`)."""
+
+    file: str  # the CSV's name (no path of the machine)
+    rows: list[dict]
+    config: dict[str, Any]
+
+    @classmethod
+    def read(cls, path: Path, fig: CostFigure, spec: sweeps.SweepSpec, args: Any) -> Merged:
+        """Read and check `path` before anything is computed (bad input: one line, exit 2)."""
+        meta = path.with_suffix(".json")
+        if path.suffix != ".csv" or not path.is_file() or not meta.is_file():
+            _usage(fig.name, f"{path} is not a figure CSV with its JSON beside it")
+        try:
+            saved = json.loads(meta.read_text(encoding="utf-8"))
+            with open(path, newline="", encoding="utf-8") as fh:
+                rows = [_parsed(row) for row in csv.DictReader(fh)]
+            config, scenario = saved["config"], saved["scenario"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            _usage(fig.name, f"{path}: unreadable ({type(err).__name__}: {err})")
+        budget = sweeps.figure_budget(args, spec)
+        checks = {"figure": (saved.get("figure"), fig.name),
+                  "grid": (config.get("grid"), _json(spec.grid(args.quick).to_dict())),
+                  "episodes": (config.get("episodes"), budget["episodes"]),
+                  "eval_seed": (config.get("eval_seed"), args.seed)}  # fmt: skip
+        for field, (theirs, ours) in checks.items():
+            if theirs != ours:
+                _usage(fig.name, f"{path.name} has {field} {theirs!r}, this run {ours!r}")
+        if not _same_numbers(scenario, _json(spec.base_scenario().to_dict())):
+            _usage(fig.name, f"{path.name} was computed on another base scenario")
+        if not rows or any(fig.x not in row or "scheme" not in row for row in rows):
+            _usage(fig.name, f"{path.name} has no rows with columns {fig.x!r} and 'scheme'")
+        return cls(path.name, rows, config)
+
+    def kept(self, run_rows: list[dict]) -> list[dict]:
+        """The saved rows of the schemes (and seed rows) that this run did not compute."""
+        computed = {row["scheme"] for row in run_rows}
+        return [row for row in self.rows if row["scheme"] not in computed]
+
+    def check_shared(self, run_rows: list[dict], fig: CostFigure) -> None:
+        """Refuse (one line, exit 2) when a scheme in both runs has another mean cost at a
+        point: the saved rows were not computed on this run's episodes."""
+        saved = {(row[fig.x], row["scheme"]): row["cost_mean"] for row in self.rows}
+        for row in run_rows:
+            old = saved.get((row[fig.x], row["scheme"]))
+            if old is not None and not math.isclose(row["cost_mean"], old, rel_tol=MERGE_RTOL):
+                _usage(fig.name, f"{row['scheme']} at {fig.x} = {row[fig.x]:g} costs "
+                       f"{row['cost_mean']:.6g} here, {old:.6g} in {self.file} (rtol "
+                       f"{MERGE_RTOL:g}): not the same episodes; nothing merged")  # fmt: skip
+
+    def rows_with(self, run_rows: list[dict]) -> list[dict]:
+        return run_rows + self.kept(run_rows)
+
+    def schemes_with(self, schemes: Sequence[str], order: Sequence[str]) -> tuple[str, ...]:
+        """`schemes` and the saved ones, in the figure's scheme `order` (others last)."""
+        names = {*schemes, *(row["scheme"] for row in self.rows)} & {*schemes, *order}
+        return tuple(sorted(names, key=lambda s: order.index(s) if s in order else len(order)))
+
+    def record(self, run_rows: list[dict]) -> dict[str, Any]:
+        """What the JSON says of the merge: the file, the schemes taken from it, its config."""
+        taken = sorted({row["scheme"] for row in self.kept(run_rows)})
+        return {"file": self.file, "schemes": taken, "config": self.config}
+
+
+def _parsed(row: dict[str, str]) -> dict[str, Any]:
+    """A CSV row (`sweeps.write_csv`) as the sweep wrote it: numbers as numbers, empty
+    fields as None."""
+    text = {"scheme", "paired_vs", "verdict", "nonfinite_fields"}
+    return {k: v if k in text else (None if v == "" else float(v)) for k, v in row.items()}
+
+
+def _json(value: Any) -> Any:
+    """`value` as its JSON round trip gives it back (lists for tuples)."""
+    return json.loads(json.dumps(value))
+
+
+def _same_numbers(a: Any, b: Any) -> bool:
+    """Equal trees, numbers to float32 rounding (a JSON float may print either way)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_numbers(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same_numbers(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, int | float) and isinstance(b, int | float):
+        return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-12)
+    return a == b
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,8 +182,14 @@ def run_cost_figure(fig: CostFigure, argv: Sequence[str] | None = None) -> dict[
     args = setup.parse_args(fig.description, argv, add=sweeps.add_spec_args)
     out = setup.out_dir(args, fig.name)
     spec = sweeps.spec_from_args(fig.spec, args, fig.x)
+    merged = Merged.read(Path(args.merge), fig, spec, args) if args.merge else None
     result = sweeps.figure_sweep(args, out, spec)
-    shown = [r for r in result.rows if r["scheme"] in spec.schemes]
+    schemes, rows = spec.schemes, result.rows
+    if merged is not None:
+        merged.check_shared(result.rows, fig)
+        schemes = merged.schemes_with(spec.schemes, fig.spec.schemes)
+        rows = merged.rows_with(result.rows)
+    shown = [r for r in rows if r["scheme"] in schemes]
     paths = setup.output_paths(out, fig.name)
     b = sweeps.figure_budget(args, spec)
     title = fig.title or f"{fig.description}\n({budget_note(b)})"
@@ -82,19 +197,19 @@ def run_cost_figure(fig: CostFigure, argv: Sequence[str] | None = None) -> dict[
                         ylabel="average LQR cost per cycle", title=title,
                         x_transform=fig.x_transform, logy=fig.logy, logx=fig.logx)  # fmt: skip
     print(f"{fig.description}: mean LQR cost per cycle ± 95% CI over {b['episodes']} episodes")
-    print(tables.cost_table(shown, fig.x, spec.schemes, x_label=fig.table_label or fig.x,
+    print(tables.cost_table(shown, fig.x, schemes, x_label=fig.table_label or fig.x,
                             x_transform=fig.x_transform))  # fmt: skip
-    if "prescient" in spec.schemes:
+    if "prescient" in schemes:
         paths["gap_png"] = out / f"{fig.name}_gap.png"
         plotting.plot_gap(shown, fig.x, paths["gap_png"], xlabel=fig.xlabel,
                           title=f"gap to the prescient bound\n({budget_note(b)})",
                           x_transform=fig.x_transform, logx=fig.logx)  # fmt: skip
-        print(tables.gap_table(shown, fig.x, spec.schemes, x_label=fig.table_label or fig.x,
+        print(tables.gap_table(shown, fig.x, schemes, x_label=fig.table_label or fig.x,
                                x_transform=fig.x_transform))  # fmt: skip
-    config = _finish(args, clock, out, fig.name, result, spec)
+    config = _finish(args, clock, out, fig.name, result, spec, merged)
     print(f"wrote {out}/{fig.name}.{{csv,png,json}} in {config['wall_seconds']:.1f} s "
           f"(sweep {result.seconds:.1f} s)")  # fmt: skip
-    return {"rows": result.rows, **paths}
+    return {"rows": rows, **paths}
 
 
 @dataclasses.dataclass(frozen=True)

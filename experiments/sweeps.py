@@ -70,8 +70,8 @@ MAX_EPISODES = 1_000_000
 
 
 def add_spec_args(p: argparse.ArgumentParser) -> None:
-    """`--schemes`, `--values` and `--episodes`: explore a figure's range (e.g. baselines
-    only) or its evaluation budget."""
+    """`--schemes`, `--values`, `--episodes` and `--merge`: explore a figure's range (e.g.
+    baselines only) or its evaluation budget, or complete an earlier run of it."""
     p.add_argument("--episodes", type=_episodes, default=None,
                    help="evaluation episodes per point (default: the figure's)")  # fmt: skip
     p.add_argument("--schemes", nargs="+", default=None, metavar="NAME",
@@ -84,6 +84,11 @@ def add_spec_args(p: argparse.ArgumentParser) -> None:
         metavar="X",
         help="values of the x axis, in the CSV's units (default: the figure's)",
     )
+    p.add_argument("--merge", default=None, metavar="CSV",
+                   help="a CSV this figure wrote earlier (its JSON beside it) on the same grid, "
+                   "episodes and seed: its rows of the schemes not run here join the figure "
+                   "(e.g. --schemes apg greedy adds APG without running the planners "
+                   "again; a scheme in both must agree)")  # fmt: skip
 
 
 def spec_from_args(spec: SweepSpec, args: argparse.Namespace, x: str) -> SweepSpec:
@@ -153,17 +158,28 @@ def figure_sweep(
     sweep_dir, reused = out / sub, False
     if reuse_from is not None and (out.parent / reuse_from / sub).is_dir():
         sweep_dir, reused = out.parent / reuse_from / sub, True
-    drl = None
-    if "drl" in schemes:
-        also = {"apg": budgets.apg_config(args.quick)} if "apg" in schemes else None
-        drl = drl_runner(budgets.ppo_config(args.quick), seeds=b["seeds"],
-                         episodes=b["episodes"], train_seed=args.seed, also=also)  # fmt: skip
+    drl = learned_rows_runner(args, spec)
     start = time.perf_counter()
     rows = run_sweep(grid, schemes, sweep_dir, seed=args.seed, episodes=b["episodes"],
                      chunk_size=chosen["chunk_size"], progress=not args.quiet,
                      drl=drl)  # fmt: skip
     seconds = time.perf_counter() - start
     return SweepResult(rows, grid, chosen, sweep_dir, seconds, reused)
+
+
+def learned_rows_runner(args: argparse.Namespace, spec: SweepSpec):
+    """`drl_runner` of the learned rows among the schemes ("drl": PPO, "apg"), trained in
+    one program on the same keys, or None without any (e.g. `--schemes apg greedy` adds
+    APG to a figure without the paper's PPO: `--merge`)."""
+    b = figure_budget(args, spec)
+    configs = {"drl": budgets.ppo_config(args.quick), "apg": budgets.apg_config(args.quick)}
+    learned = [name for name in configs if name in spec.schemes]
+    if not learned:
+        return None
+    first, *rest = learned
+    return drl_runner(configs[first], seeds=b["seeds"], episodes=b["episodes"],
+                      train_seed=args.seed, name=first,
+                      also={name: configs[name] for name in rest} or None)  # fmt: skip
 
 
 def sweep_config(result: SweepResult, spec: SweepSpec) -> dict[str, Any]:

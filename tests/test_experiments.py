@@ -148,19 +148,92 @@ def test_imports_have_no_side_effects():
     subprocess.run([sys.executable, "-c", code], check=True, cwd=repo, env=env, timeout=300)
 
 
-def test_quick_figure_baselines(tmp_path):
+def _quick_cost_vs_bmax(out: Path, *flags: str) -> dict:
+    module = importlib.import_module("experiments.cost_vs_bmax")
+    return module.main(["--quick", "--quiet", "--out", str(out), *flags])
+
+
+@pytest.fixture(scope="module")
+def quick_equal(tmp_path_factory):
+    """cost_vs_bmax's quick grid with `equal` alone: (output directory, main's result)."""
+    out = tmp_path_factory.mktemp("quick") / "cost_vs_bmax"
+    return out, _quick_cost_vs_bmax(out, "--schemes", "equal")
+
+
+def test_quick_figure_baselines(quick_equal):
     """cost_vs_bmax's quick grid with one baseline (no training): CSV, PNG, JSON."""
     schemes = ("equal",)
-    out = tmp_path / "cost_vs_bmax"
-    module = importlib.import_module("experiments.cost_vs_bmax")
-    argv = ["--quick", "--quiet", "--schemes", *schemes, "--out", str(out)]
-    result = module.main(argv)
+    out, result = quick_equal
     rows = _check_files(out, "cost_vs_bmax")
     assert len(rows) == len(result["rows"]) == 2 * len(schemes)
     spec = sweeps.SweepSpec(axes={}, quick={}, schemes=schemes)
     _check_sweep_rows(rows, ["B_max"], spec)
     config = json.loads((out / "cost_vs_bmax.json").read_text())["config"]
     assert config["schemes"] == list(schemes) and config["ppo"] is None
+
+
+def test_merge_completes_a_figure_and_checks_the_shared_scheme(quick_equal, tmp_path):
+    """--merge: a run of sensing and equal joins the saved equal-only figure (equal agrees:
+    the same episodes), in the figure's scheme order, and says so in its JSON."""
+    saved, _ = quick_equal
+    out = tmp_path / "merged"
+    result = _quick_cost_vs_bmax(out, "--schemes", "sensing", "equal",
+                                 "--merge", str(saved / "cost_vs_bmax.csv"))  # fmt: skip
+    rows = _read_csv(out / "cost_vs_bmax.csv")
+    assert [r["scheme"] for r in rows] == [r["scheme"] for r in result["rows"]]
+    assert sorted(r["scheme"] for r in rows) == ["equal"] * 2 + ["sensing"] * 2
+    merged = json.loads((out / "cost_vs_bmax.json").read_text())["config"]["merged"]
+    assert merged["file"] == "cost_vs_bmax.csv" and merged["schemes"] == []  # equal: this run's
+    again = tmp_path / "sensing_only"
+    _quick_cost_vs_bmax(again, "--schemes", "sensing", "--merge", str(saved / "cost_vs_bmax.csv"))
+    config = json.loads((again / "cost_vs_bmax.json").read_text())["config"]
+    assert config["merged"]["schemes"] == ["equal"] and config["schemes"] == ["sensing"]
+    assert sorted(r["scheme"] for r in _read_csv(again / "cost_vs_bmax.csv")) == sorted(
+        r["scheme"] for r in rows)  # fmt: skip
+
+
+def test_learned_rows_are_any_of_drl_and_apg():
+    """The figure's trainer trains what its schemes name: PPO ("drl") and APG in one
+    program (PPO's settings first, so earlier chunks stay valid), APG alone, or nothing."""
+    args = setup.parse_args("x", ["--quick"], sweeps.add_spec_args)
+
+    def runner(*schemes: str):
+        return sweeps.learned_rows_runner(args, sweeps.SweepSpec({}, {}, schemes=schemes))
+
+    both, alone = runner("drl", "apg", "greedy"), runner("apg", "greedy")
+    assert both.names == ("drl", "apg") and both.settings["also"]["apg"]["agent"] == "apg"
+    assert alone.names == ("apg",) and alone.settings["agent"] == "apg"
+    assert alone.settings["config"] == both.settings["also"]["apg"]["config"]
+    assert runner("drl").names == ("drl",) and runner("equal", "greedy") is None
+
+
+def _tampered_copy(saved: Path, tmp_path: Path) -> Path:
+    """The saved figure with equal's first cost raised by 1%."""
+    text = (saved / "cost_vs_bmax.csv").read_text().splitlines()
+    header, first = text[0].split(","), text[1].split(",")
+    column = header.index("cost_mean")
+    first[column] = repr(float(first[column]) * 1.01)
+    (tmp_path / "cost_vs_bmax.csv").write_text("\n".join([text[0], ",".join(first), *text[2:]]))
+    (tmp_path / "cost_vs_bmax.json").write_text((saved / "cost_vs_bmax.json").read_text())
+    return tmp_path / "cost_vs_bmax.csv"
+
+
+def test_merge_refuses_other_episodes_other_grids_and_other_costs(quick_equal, tmp_path, capsys):
+    """One line naming --merge, exit 2: a file of other settings before anything runs, a
+    shared scheme whose costs differ after the run (nothing merged is written)."""
+    saved, _ = quick_equal
+    csv_file = str(saved / "cost_vs_bmax.csv")
+    bad = [(["--episodes", "8", "--merge", csv_file], "has episodes 16, this run 8"),
+           (["--values", "20000", "--merge", csv_file], "has grid"),
+           (["--merge", str(saved / "cost_vs_bmax.json")], "is not a figure CSV"),
+           (["--merge", _tampered_copy(saved, tmp_path)], "not the same episodes")]  # fmt: skip
+    for flags, message in bad:
+        with pytest.raises(SystemExit) as stop:
+            _quick_cost_vs_bmax(tmp_path / "out", "--schemes", "equal", *map(str, flags))
+        err = capsys.readouterr().err.strip().splitlines()
+        assert stop.value.code == 2 and len(err) == 1, err
+        assert err[0].startswith("cost_vs_bmax: --merge: ") and message in err[0], err
+    assert not (tmp_path / "out" / "cost_vs_bmax.csv").exists()
 
 
 # --------------------------------------------------------------------------- slow: quick modes

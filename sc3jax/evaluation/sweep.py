@@ -192,8 +192,8 @@ def run_sweep(
     stops early (to test resuming). Every row of a scheme gets its paired difference to
     `paired_vs` on the same draws (`paired_vs`, `diff_mean`, `diff_ci95`, `verdict`;
     when that scheme is evaluated). `drl(points, scenarios, key, bounds) -> (rows, costs)`
-    trains and evaluates agents on a chunk when "drl" is among the schemes (the names of
-    its further learners, `drl.names`, may be listed too, to place their rows); it also
+    trains and evaluates agents on a chunk when "drl" or another of its learners' row
+    names (`drl.names`) is among the schemes (listed, they place their rows); it also
     evaluates the `prescient` bounds among the schemes (`bounds`, names), with the trained
     agents among their starts, so that no agent of the sweep beats the bound's optimiser
     on its objective. A scheme among a bound's registered starts (greedy, mpc) takes its rows
@@ -212,7 +212,8 @@ def run_sweep(
             get_scheme(name)
     if "drl" in schemes and drl is None:
         raise ValueError("schemes: 'drl' needs a trainer (use sc3jax.evaluation.sweep.drl_runner)")
-    bounds = [n for n in schemes if "drl" in schemes and n not in learned and _is_bound(n)]
+    trains = drl is not None and any(name in learned for name in schemes)
+    bounds = [n for n in schemes if trains and n not in learned and _is_bound(n)]
     points = grid.points()
     scenarios = [grid.scenario(p) for p in points]  # validates every point before compiling
     check_episodes(episodes, scenarios[0], points=min(chunk_size, len(points)))
