@@ -60,9 +60,11 @@ def _finish(
     return config
 
 
-#: Relative agreement of a scheme's mean cost in both runs of `--merge` (the same episodes
-#: give the same costs up to float rounding; other draws differ by about the CI, ≥ 1e-2).
-MERGE_RTOL = 1e-4
+#: Relative agreement of a scheme's mean cost in both runs of `--merge`: the same episodes
+#: give the same costs up to float rounding, which the loop amplifies near instability
+#: (greedy at K = 10, 10 kHz: 3.3e-4 between jax 0.9.2 and 0.10.2); other draws differ by
+#: about half the CI (≥ 1e-2 at 300 episodes).
+MERGE_RTOL = 1e-3
 
 
 def _usage(fig_name: str, message: str) -> None:
