@@ -45,16 +45,16 @@ def _finish(
     name: str,
     result: sweeps.SweepResult,
     spec: sweeps.SweepSpec,
-    merged: Merged | None = None,
+    merged: tuple[Merged, list[dict]] | None = None,
 ) -> dict[str, Any]:
-    """Write CSV and JSON (sweep config, run info, base scenario, what `merged` added); the
-    run's config."""
+    """Write CSV and JSON (sweep config, run info, base scenario); the run's config. With
+    `merged` (the merge and the rows it gave), those rows and what the merge added."""
     config = {**sweeps.sweep_config(result, spec),
               **clock.info(args.quick, sweeps.figure_budget(args, spec))}  # fmt: skip
     rows = result.rows
     if merged is not None:
-        rows = merged.rows_with(result.rows)
-        config["merged"] = merged.record(result.rows)
+        merge, rows = merged
+        config["merged"] = merge.record(result.rows)
     sweeps.write_outputs(setup.output_paths(out, name), name, rows, config,
                          spec.base_scenario())  # fmt: skip
     return config
@@ -125,8 +125,12 @@ class Merged:
                        f"{row['cost_mean']:.6g} here, {old:.6g} in {self.file} (rtol "
                        f"{MERGE_RTOL:g}): not the same episodes; nothing merged")  # fmt: skip
 
-    def rows_with(self, run_rows: list[dict]) -> list[dict]:
-        return run_rows + self.kept(run_rows)
+    def rows_with(self, run_rows: list[dict], order: Sequence[str]) -> list[dict]:
+        """This run's rows and the saved ones it lacks, in the figure's scheme `order`
+        (stable: points in order within a scheme; seed rows and others last)."""
+        rank = {name: i for i, name in enumerate(order)}
+        rows = run_rows + self.kept(run_rows)
+        return sorted(rows, key=lambda row: rank.get(row["scheme"], len(rank)))
 
     def schemes_with(self, schemes: Sequence[str], order: Sequence[str]) -> tuple[str, ...]:
         """`schemes` and the saved ones, in the figure's scheme `order` (others last)."""
@@ -190,7 +194,7 @@ def run_cost_figure(fig: CostFigure, argv: Sequence[str] | None = None) -> dict[
     if merged is not None:
         merged.check_shared(result.rows, fig)
         schemes = merged.schemes_with(spec.schemes, fig.spec.schemes)
-        rows = merged.rows_with(result.rows)
+        rows = merged.rows_with(result.rows, schemes)
     shown = [r for r in rows if r["scheme"] in schemes]
     paths = setup.output_paths(out, fig.name)
     b = sweeps.figure_budget(args, spec)
@@ -208,7 +212,8 @@ def run_cost_figure(fig: CostFigure, argv: Sequence[str] | None = None) -> dict[
                           x_transform=fig.x_transform, logx=fig.logx)  # fmt: skip
         print(tables.gap_table(shown, fig.x, schemes, x_label=fig.table_label or fig.x,
                                x_transform=fig.x_transform))  # fmt: skip
-    config = _finish(args, clock, out, fig.name, result, spec, merged)
+    config = _finish(args, clock, out, fig.name, result, spec,
+                     None if merged is None else (merged, rows))  # fmt: skip
     print(f"wrote {out}/{fig.name}.{{csv,png,json}} in {config['wall_seconds']:.1f} s "
           f"(sweep {result.seconds:.1f} s)")  # fmt: skip
     return {"rows": rows, **paths}

@@ -181,7 +181,7 @@ def test_merge_completes_a_figure_and_checks_the_shared_scheme(quick_equal, tmp_
                                  "--merge", str(saved / "cost_vs_bmax.csv"))  # fmt: skip
     rows = _read_csv(out / "cost_vs_bmax.csv")
     assert [r["scheme"] for r in rows] == [r["scheme"] for r in result["rows"]]
-    assert sorted(r["scheme"] for r in rows) == ["equal"] * 2 + ["sensing"] * 2
+    assert [r["scheme"] for r in rows] == ["equal"] * 2 + ["sensing"] * 2  # the figure's order
     merged = json.loads((out / "cost_vs_bmax.json").read_text())["config"]["merged"]
     assert merged["file"] == "cost_vs_bmax.csv" and merged["schemes"] == []  # equal: this run's
     again = tmp_path / "sensing_only"
