@@ -33,7 +33,7 @@ test: lint
 test-all: lint .venv/.installed-wandb
 	$(PY) -m pytest -q -n 2 --dist loadfile -m ""
 
-# The main job: train the default allocator (APG, B_max = 50 kHz, 4e5 env steps), then
+# The main job: train the default allocator (APG preset best, B_max = 50 kHz, 4e6 env steps), then
 # evaluate it next to every scheme on 1000 common-random-number episodes (replaces runs/main).
 run: install
 	.venv/bin/sc3jax train --seeds 1 --out runs/main --overwrite

@@ -2,6 +2,7 @@
 grid axes take commas and/or spaces, agent flags are checked against --algo's config. Bad
 input, by class: tests/test_bad_inputs.py."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -9,7 +10,7 @@ import sys
 
 import pytest
 
-from sc3jax import schemes
+from sc3jax import agents, schemes
 from sc3jax.cli import (
     _fresh_run_dir,
     _list,
@@ -126,7 +127,11 @@ def test_agent_flags_build_the_config():
     config = _agent_config(args)
     assert type(config).__name__ == "TD3Config"
     assert (config.policy_delay, config.learning_rate, config.reward) == (3, 5e-4, "expected")
-    assert type(_agent_config(parser.parse_args(["train"]))).__name__ == "APGConfig"
+    default = _agent_config(parser.parse_args(["train"]))  # apg, preset best
+    assert default == agents.make_config("apg", "best") != agents.APGConfig()
+    assert default.total_steps > agents.APGConfig().total_steps
+    shorter = _agent_config(parser.parse_args(["train", "--total-steps", "4096"]))
+    assert shorter == dataclasses.replace(default, total_steps=4096)  # a flag beats the preset
     args = parser.parse_args(["train", "--preset", "tuned", "--no-normalize-obs",
                               "--ent-coef", "0.01"])  # fmt: skip
     config = _agent_config(args)  # only a preset named: the first agent that has it, ppo
@@ -246,13 +251,13 @@ def test_train_writes_checkpoint_metrics_and_evaluation(tmp_path, capsys, algo):
 
 def test_run_file_names_the_agent_so_resume_survives_a_change_of_defaults(tmp_path):
     """A new run's run.json spells out --algo and --preset (here the defaults: apg,
-    default); a run.json of a run that named neither resumes as the old default, PPO tuned."""
+    best); a run.json of a run that named neither resumes as the old default, PPO tuned."""
     argv = ["train", "--out", str(tmp_path / "new")]
     args = build_parser().parse_args(argv)
     args.argv = argv
     _resolve_agent(args)
     saved = json.loads((_fresh_run_dir(args) / "run.json").read_text())["argv"]
-    assert saved[-4:] == ["--algo", "apg", "--preset", "default"]
+    assert saved[-4:] == ["--algo", "apg", "--preset", "best"]
     old = tmp_path / "old"
     old.mkdir()
     legacy = ["train", "--total-steps", "256", "--num-steps", "128", "--out", str(old)]

@@ -92,10 +92,13 @@ Params = Any
 #: sensor-token network (`networks.TokenActor`, any K; its features are scaled by
 #: construction, so it takes no observation normalisation).
 NETWORKS = ("three_path", "tokens")
-#: Named configurations: "default" is the class defaults (`sc3jax train`'s agent);
+#: Named configurations: "default" is the class defaults; "best" (`sc3jax train`'s agent)
+#: the same trainer for ten times the env steps, which beats mpc with 3/3 seeds where 4e5
+#: tied it (100 kHz, T = 2 ms; README "Results": 3 seeds in 206 s on 2 CPU cores);
 #: "tokens" the sensor-token actor (model §6.4), which transfers across K.
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
+    "best": {"total_steps": 4_000_000},
     "tokens": {"network": "tokens", "normalize_obs": False},
     "greedy_residual": {"network": "tokens", "normalize_obs": False, "prior": "greedy"},
 }
@@ -494,7 +497,7 @@ AGENT = register_agent(
         policy_params=policy_params,
         policy_action=policy_action,
         traceable=TRACEABLE,
-        default_preset="default",
+        default_preset="best",
         reads_scenario=lambda config: config.network == "tokens",
     )
 )
