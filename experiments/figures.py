@@ -116,9 +116,13 @@ class Merged:
 
     def check_shared(self, run_rows: list[dict], fig: CostFigure) -> None:
         """Refuse (one line, exit 2) when a scheme in both runs has another mean cost at a
-        point: the saved rows were not computed on this run's episodes."""
+        point: the saved rows were not computed on this run's episodes. Learned rows are
+        not compared (their training settings may differ on purpose): they replace the
+        saved ones (`record` lists them)."""
         saved = {(row[fig.x], row["scheme"]): row["cost_mean"] for row in self.rows}
         for row in run_rows:
+            if _learned(row["scheme"]):
+                continue
             old = saved.get((row[fig.x], row["scheme"]))
             if old is not None and not math.isclose(row["cost_mean"], old, rel_tol=MERGE_RTOL):
                 _usage(fig.name, f"{row['scheme']} at {fig.x} = {row[fig.x]:g} costs "
@@ -138,9 +142,17 @@ class Merged:
         return tuple(sorted(names, key=lambda s: order.index(s) if s in order else len(order)))
 
     def record(self, run_rows: list[dict]) -> dict[str, Any]:
-        """What the JSON says of the merge: the file, the schemes taken from it, its config."""
+        """What the JSON says of the merge: the file, the schemes taken from it, the learned
+        rows this run replaced, its config."""
         taken = sorted({row["scheme"] for row in self.kept(run_rows)})
-        return {"file": self.file, "schemes": taken, "config": self.config}
+        saved = {row["scheme"] for row in self.rows}
+        replaced = sorted({r["scheme"] for r in run_rows if _learned(r["scheme"])} & saved)
+        return {"file": self.file, "schemes": taken, "replaced": replaced, "config": self.config}
+
+
+def _learned(scheme: str) -> bool:
+    """A trained agent's row (`drl`, `apg`, or one seed of either)."""
+    return scheme.split("_seed")[0] in sweeps.LEARNED
 
 
 def _parsed(row: dict[str, str]) -> dict[str, Any]:

@@ -33,6 +33,8 @@ from sc3jax.evaluation.sweep import Grid, drl_runner, run_sweep, write_csv
 #: beside it on the same keys (`drl_runner`'s `also`).
 COST_SCHEMES = ("drl", "apg", "equal", "sensing", "communication", "greedy", "mpc",
                 "prescient", "full")  # fmt: skip
+#: The learned rows of a cost figure: the agents its trainer trains (`learned_rows_runner`).
+LEARNED = ("drl", "apg")
 #: Metric columns that must be numbers (never NaN) in every CSV row.
 METRICS = ("cost_mean", "cost_ci95", "state_cost", "input_cost", "throughput", "diverged")
 
@@ -173,7 +175,7 @@ def learned_rows_runner(args: argparse.Namespace, spec: SweepSpec):
     APG to a figure without the paper's PPO: `--merge`)."""
     b = figure_budget(args, spec)
     configs = {"drl": budgets.ppo_config(args.quick), "apg": budgets.apg_config(args.quick)}
-    learned = [name for name in configs if name in spec.schemes]
+    learned = [name for name in LEARNED if name in spec.schemes]
     if not learned:
         return None
     first, *rest = learned

@@ -25,7 +25,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from experiments import budgets, setup, sweeps, tables
+from experiments import budgets, figures, setup, sweeps, tables
 
 FIGURES = ("cost_vs_bmax", "state_input_cost", "throughput", "cost_vs_T", "cost_vs_power",
            "cost_vs_noise", "allocation_vs_gain", "allocation_vs_phi", "k10")  # fmt: skip
@@ -205,6 +205,27 @@ def test_learned_rows_are_any_of_drl_and_apg():
     assert alone.names == ("apg",) and alone.settings["agent"] == "apg"
     assert alone.settings["config"] == both.settings["also"]["apg"]["config"]
     assert runner("drl").names == ("drl",) and runner("equal", "greedy") is None
+
+
+def test_merge_replaces_learned_rows_and_compares_the_others(capsys):
+    """A learned row (apg, its seeds) of other training settings replaces the saved one
+    without a comparison; a baseline of another cost is refused."""
+    from experiments.cost_vs_bmax import FIGURE
+
+    def row(scheme: str, cost: float) -> dict:
+        return {"B_max": 5e4, "scheme": scheme, "cost_mean": cost}
+
+    saved = [row("apg", 3.0), row("apg_seed0", 3.0), row("greedy", 3.1), row("mpc", 3.0)]
+    merge = figures.Merged("cost_vs_bmax.csv", saved, {})
+    run = [row("apg", 2.8), row("apg_seed0", 2.8), row("greedy", 3.1)]
+    merge.check_shared(run, FIGURE)  # apg differs: replaced, not compared
+    record = merge.record(run)
+    assert record["replaced"] == ["apg", "apg_seed0"] and record["schemes"] == ["mpc"]
+    assert [r["scheme"] for r in merge.rows_with(run, FIGURE.spec.schemes)] == [
+        "apg", "greedy", "mpc", "apg_seed0"]  # fmt: skip
+    with pytest.raises(SystemExit) as stop:
+        merge.check_shared([row("greedy", 3.2)], FIGURE)
+    assert stop.value.code == 2 and "greedy at B_max = 50000" in capsys.readouterr().err
 
 
 def _tampered_copy(saved: Path, tmp_path: Path) -> Path:
