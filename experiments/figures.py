@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments import plotting, setup, sweeps, tables
+from sc3jax.evaluation.sweep import in_scheme_order
 
 
 def khz(hz: float) -> float:
@@ -130,11 +131,9 @@ class Merged:
                        f"{MERGE_RTOL:g}): not the same episodes; nothing merged")  # fmt: skip
 
     def rows_with(self, run_rows: list[dict], order: Sequence[str]) -> list[dict]:
-        """This run's rows and the saved ones it lacks, in the figure's scheme `order`
-        (stable: points in order within a scheme; seed rows and others last)."""
-        rank = {name: i for i, name in enumerate(order)}
-        rows = run_rows + self.kept(run_rows)
-        return sorted(rows, key=lambda row: rank.get(row["scheme"], len(rank)))
+        """This run's rows and the saved ones it lacks, ordered as a sweep orders them
+        (`in_scheme_order`: the schemes of `order`, seed rows where "drl" is)."""
+        return in_scheme_order(run_rows + self.kept(run_rows), order)
 
     def schemes_with(self, schemes: Sequence[str], order: Sequence[str]) -> tuple[str, ...]:
         """`schemes` and the saved ones, in the figure's scheme `order` (others last)."""

@@ -221,8 +221,8 @@ def test_merge_replaces_learned_rows_and_compares_the_others(capsys):
     merge.check_shared(run, FIGURE)  # apg differs: replaced, not compared
     record = merge.record(run)
     assert record["replaced"] == ["apg", "apg_seed0"] and record["schemes"] == ["mpc"]
-    assert [r["scheme"] for r in merge.rows_with(run, FIGURE.spec.schemes)] == [
-        "apg", "greedy", "mpc", "apg_seed0"]  # fmt: skip
+    order = ["apg_seed0", "apg", "greedy", "mpc"]  # a sweep's: seed rows where drl is
+    assert [r["scheme"] for r in merge.rows_with(run, FIGURE.spec.schemes)] == order
     with pytest.raises(SystemExit) as stop:
         merge.check_shared([row("greedy", 3.2)], FIGURE)
     assert stop.value.code == 2 and "greedy at B_max = 50000" in capsys.readouterr().err

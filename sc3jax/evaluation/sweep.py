@@ -271,7 +271,7 @@ def run_sweep(
             summary = devices.to_host(evaluate_stacked(stacked, name, key, episodes))
             chunk_rows += _rows(chunk_points, name, summary, seeds=1)
             costs[name] = summary["episode_cost"]
-        chunk_rows = _in_scheme_order(chunk_rows, schemes)
+        chunk_rows = in_scheme_order(chunk_rows, schemes)
         _add_paired(chunk_rows, costs, paired_vs)
         if devices.is_primary():
             write_chunk(path, fingerprint, chunk_rows)
@@ -316,7 +316,7 @@ def read_chunk(path: Path, fingerprint: str) -> list[dict] | None:
     return rows
 
 
-def _in_scheme_order(rows: list[dict], schemes: Sequence[str]) -> list[dict]:
+def in_scheme_order(rows: list[dict], schemes: Sequence[str]) -> list[dict]:
     """Rows in the order of `schemes` (a trainer's rows, e.g. drl_seed<i>, where "drl" is),
     without the rows of a bound's start schemes that are not among `schemes`."""
     registered = set(scheme_names())
