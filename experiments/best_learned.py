@@ -2,15 +2,16 @@
 
     python -m experiments.best_learned [--quick] [--out DIR] [--seed 0]
         [--groups paper T2ms p-1dBW k10] [--seeds 3] [--episodes 1000]
-        [--k10-episodes 300] [--k10-b-max 75 100 150 200] [--steps 400000]
+        [--k10-episodes 300] [--k10-b-max 75 100 150 200] [--steps 400000] [--num-envs 64]
         [--distill-steps 0] [--anneal-lr] [--no-bound] [--reference-cache DIR]
 
 For every point of the groups below, `--seeds` APG agents (`agents.APGConfig`, the
-defaults, `--steps` env steps; training seeds `--seed` + i) are trained in one vmapped
-program per group, then each seed and the schemes `greedy`, `mpc` and `prescient` (the
-non-causal bound) are evaluated on the same `--episodes` episodes (evaluation key
-`--seed` + 1, never a training key). Reported per point and seed: the paired difference
-seed − greedy and seed − mpc (mean, 95% CI, verdict), and every scheme's gap to prescient.
+defaults but `--steps` env steps over `--num-envs` environments per gradient step;
+training seeds `--seed` + i) are trained in one vmapped program per group, then each
+seed and the schemes `greedy`, `mpc` and `prescient` (the non-causal bound) are
+evaluated on the same `--episodes` episodes (evaluation key `--seed` + 1, never a
+training key). Reported per point and seed: the paired difference seed − greedy and
+seed − mpc (mean, 95% CI, verdict), and every scheme's gap to prescient.
 With `--distill-steps N`, also "apgd": each seed distilled from mpc (`apg.distill`, N
 DAgger steps) then fine-tuned with the analytic gradient for the same `--steps`
 (`APGConfig(distill_steps=N)`, what `sc3jax train --distill-steps N` trains).
@@ -52,9 +53,10 @@ GROUPS: dict[str, dict[str, Any]] = {
 }
 QUICK_AXES = {"paper": {"B_max": (50e3,)}, "k10": {"B_max": (100e3,)},
               **{n: GROUPS[n]["axes"] for n in ("paper100", "T2ms", "p-1dBW")}}  # fmt: skip
-QUICK = {"seeds": 2, "episodes": 16, "k10_episodes": 8, "steps": 2048, "distill_steps": 0}
+QUICK = {"seeds": 2, "episodes": 16, "k10_episodes": 8, "steps": 2048, "distill_steps": 0,
+         "num_envs": 64}  # fmt: skip
 FULL = {"seeds": 3, "episodes": 1000, "k10_episodes": 300, "steps": 400_000,
-        "distill_steps": 0}  # fmt: skip
+        "distill_steps": 0, "num_envs": 64}  # fmt: skip
 REFERENCES = ("greedy", "mpc")
 BOUND = "prescient"
 
@@ -91,7 +93,19 @@ def _parse(argv: Sequence[str] | None):
         setup.usage_error(NAME, f"--reference-cache: {args.reference_cache} is not a directory")
     if args.k10_b_max is not None and not all(0 < khz < float("inf") for khz in args.k10_b_max):
         setup.usage_error(NAME, "--k10-b-max: every budget must be a finite number of kHz > 0")
+    args.config = apg_config(args)
     return args
+
+
+def apg_config(args):
+    """The agents' `APGConfig` (--steps, --num-envs, --anneal-lr), checked before anything
+    runs: a bad combination is a usage error naming the flags."""
+    from sc3jax.agents import APGConfig
+
+    try:
+        return APGConfig(total_steps=args.steps, num_envs=args.num_envs, anneal_lr=args.anneal_lr)
+    except ValueError as err:
+        setup.usage_error(NAME, f"--steps / --num-envs: {err}")
 
 
 def group_axes(name: str, args) -> dict[str, tuple[float, ...]]:
@@ -140,7 +154,7 @@ def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]
     points = grid.points()
     scenarios = [grid.scenario(p) for p in points]
     episodes = args.k10_episodes if name == "k10" else args.episodes
-    config = agents.APGConfig(total_steps=args.steps, anneal_lr=args.anneal_lr)
+    config = args.config
     seeds = args.seeds
     keys = jax.random.split(jax.random.key(args.seed), seeds)
     all_keys = jax.numpy.tile(keys, len(points))
@@ -210,7 +224,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
     args.cache = Path(args.reference_cache) if args.reference_cache else out / "references"
-    budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps}
+    budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps,
+                              "apg": dataclasses.asdict(args.config)}  # fmt: skip
     rows = [row for name in args.groups for row in _group_rows(name, args, budget)]
     paths = setup.output_paths(out, NAME)
     setup.write_rows_csv(paths["csv"], rows)

@@ -40,8 +40,8 @@ def ppo_config(quick: bool, preset: str = "tuned", **fields: Any) -> ppo.PPOConf
 
 def apg_config(quick: bool) -> apg.APGConfig:
     """The `apg` agent of the cost figures (model §6.3): `sc3jax train`'s, preset "best"
-    (4e6 env steps; figures stored before it have 4e5, their JSON says), or 4 gradient
-    steps of 8 environments × 16 cycles with --quick."""
+    (2e6 env steps of 32 environments; figures stored before it have 4e5 or 4e6 steps of
+    64, their JSON says), or 4 gradient steps of 8 environments × 16 cycles with --quick."""
     if quick:
         return apg.APGConfig(total_steps=512, num_envs=8)
     return apg.APGConfig(**apg.PRESETS["best"])

@@ -481,7 +481,9 @@ def test_best_learned_reads_its_references_back_and_recomputes_a_tampered_file(
      ("best_learned", ["--k10-b-max", "75", "nan"], "--k10-b-max"),
      ("tune_ppo", ["--batches", "0"], "--batches"),
      ("bench_evaluate", ["--devices", "1"], "--devices"),
-     ("best_learned", ["--reference-cache", "pyproject.toml"], "--reference-cache")],
+     ("best_learned", ["--reference-cache", "pyproject.toml"], "--reference-cache"),
+     ("best_learned", ["--steps", "1000", "--num-envs", "64"], "--steps / --num-envs"),
+     ("best_learned", ["--num-envs", "0"], "--num-envs")],
 )  # fmt: skip
 def test_scripts_refuse_bad_flags(capsys, script, argv, flag):
     """Bad sizes exit with status 2 and one line naming the flag, before any training."""

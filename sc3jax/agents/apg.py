@@ -93,12 +93,13 @@ Params = Any
 #: construction, so it takes no observation normalisation).
 NETWORKS = ("three_path", "tokens")
 #: Named configurations: "default" is the class defaults; "best" (`sc3jax train`'s agent)
-#: the same trainer for ten times the env steps, which beats mpc with 3/3 seeds where 4e5
-#: tied it (100 kHz, T = 2 ms; README "Results": 3 seeds in 206 s on 2 CPU cores);
-#: "tokens" the sensor-token actor (model §6.4), which transfers across K.
+#: the same trainer for 3906 gradient steps of 32 environments (2e6 env steps, five times
+#: the defaults'), which beats mpc with 3/3 seeds where 4e5 tied it (100 kHz, T = 2 ms;
+#: README "The best learned allocator"); "tokens" the sensor-token actor (model §6.4),
+#: which transfers across K.
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
-    "best": {"total_steps": 4_000_000},
+    "best": {"total_steps": 2_000_000, "num_envs": 32},
     "tokens": {"network": "tokens", "normalize_obs": False},
     "greedy_residual": {"network": "tokens", "normalize_obs": False, "prior": "greedy"},
 }
@@ -273,7 +274,9 @@ def differentiable_cycle(
     B = action_to_bandwidth(actor_action(params, obs, stats, config, s), s.B_max)
     P_post = planning.posterior(env_state.P, env_state.xhat, env_state.h2, B, s)
     next_state, _, _, done, info = with_auto_reset(step_bandwidth)(key, env_state, B, s)
-    P_next = jnp.where(done, next_state.P, planning.predict(P_post, s))
+    # the environment's own P is kept only where it was reset (P₁, no gradient), so its
+    # covariance update needs no backward pass (a fifth to a third of a gradient step)
+    P_next = jnp.where(done, jax.lax.stop_gradient(next_state.P), planning.predict(P_post, s))
     record = {"expected_cost": planning.expected_cost(P_post, s), "cost": info["cost"],
               "done": done, "obs": obs, "state": env_state}  # fmt: skip
     return next_state.replace(P=P_next), record
