@@ -36,12 +36,16 @@ Writes best_learned.{csv,json} to DIR (runs/best_learned).
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from experiments import setup, sweeps
+
+if TYPE_CHECKING:
+    from sc3jax.agents import APGConfig
 
 NAME = "best_learned"
 GROUPS: dict[str, dict[str, Any]] = {
@@ -97,10 +101,10 @@ def _parse(argv: Sequence[str] | None):
     return args
 
 
-def apg_config(args):
+def apg_config(args: argparse.Namespace) -> APGConfig:
     """The agents' `APGConfig` (--steps, --num-envs, --anneal-lr), checked before anything
     runs: a bad combination is a usage error naming the flags."""
-    from sc3jax.agents import APGConfig
+    from sc3jax.agents import APGConfig  # lazily, like this script's other sc3jax imports
 
     try:
         return APGConfig(total_steps=args.steps, num_envs=args.num_envs, anneal_lr=args.anneal_lr)
