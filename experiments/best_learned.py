@@ -40,12 +40,10 @@ import argparse
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from experiments import setup, sweeps
-
-if TYPE_CHECKING:
-    from sc3jax.agents import APGConfig
+from sc3jax.agents import APGConfig
 
 NAME = "best_learned"
 GROUPS: dict[str, dict[str, Any]] = {
@@ -58,9 +56,9 @@ GROUPS: dict[str, dict[str, Any]] = {
 QUICK_AXES = {"paper": {"B_max": (50e3,)}, "k10": {"B_max": (100e3,)},
               **{n: GROUPS[n]["axes"] for n in ("paper100", "T2ms", "p-1dBW")}}  # fmt: skip
 QUICK = {"seeds": 2, "episodes": 16, "k10_episodes": 8, "steps": 2048, "distill_steps": 0,
-         "num_envs": 64}  # fmt: skip
+         "num_envs": APGConfig.num_envs}  # fmt: skip
 FULL = {"seeds": 3, "episodes": 1000, "k10_episodes": 300, "steps": 400_000,
-        "distill_steps": 0, "num_envs": 64}  # fmt: skip
+        "distill_steps": 0, "num_envs": APGConfig.num_envs}  # fmt: skip
 REFERENCES = ("greedy", "mpc")
 BOUND = "prescient"
 
@@ -104,8 +102,6 @@ def _parse(argv: Sequence[str] | None):
 def apg_config(args: argparse.Namespace) -> APGConfig:
     """The agents' `APGConfig` (--steps, --num-envs, --anneal-lr), checked before anything
     runs: a bad combination is a usage error naming the flags."""
-    from sc3jax.agents import APGConfig  # lazily, like this script's other sc3jax imports
-
     try:
         return APGConfig(total_steps=args.steps, num_envs=args.num_envs, anneal_lr=args.anneal_lr)
     except ValueError as err:
