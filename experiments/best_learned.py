@@ -139,20 +139,31 @@ def references(scenario, names: Sequence[str], eval_seed: int, episodes: int,
     return results, False
 
 
-def _group_rows(name: str, args, budget: dict[str, Any]) -> list[dict[str, Any]]:
+def group_scenarios(args) -> dict[str, tuple[list[dict[str, Any]], list[Any]]]:
+    """Every group's (points, validated scenarios), built before anything trains: a
+    budget the compute dtype cannot hold is a usage error naming --k10-b-max."""
+    from sc3jax.evaluation.sweep import Grid
+
+    out = {}
+    for name in args.groups:
+        grid = Grid(axes=group_axes(name, args), system=GROUPS[name].get("system", "paper"))
+        try:
+            out[name] = (grid.points(), [grid.scenario(p) for p in grid.points()])
+        except ValueError as err:
+            setup.usage_error(NAME, f"--k10-b-max: {err}")
+    return out
+
+
+def _group_rows(name: str, points: list[dict[str, Any]], scenarios: list[Any], args,
+                budget: dict[str, Any]) -> list[dict[str, Any]]:  # fmt: skip
     """Train the group's agents (one program), evaluate them and the references."""
     import jax
 
     from sc3jax import agents
     from sc3jax.evaluation import evaluate, paired_difference
     from sc3jax.evaluation.evaluate import paired_verdict
-    from sc3jax.evaluation.sweep import Grid
     from sc3jax.loop.scenario import stack
 
-    spec = GROUPS[name]
-    grid = Grid(axes=group_axes(name, args), system=spec.get("system", "paper"))
-    points = grid.points()
-    scenarios = [grid.scenario(p) for p in points]
     episodes = args.k10_episodes if name == "k10" else args.episodes
     config = args.config
     seeds = args.seeds
@@ -221,12 +232,14 @@ def _gap(cost: float, bound: float | None) -> float | None:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = _parse(argv)
     setup.configure_cpu()  # one device per core: `train_many` shards the agents over them
+    groups = group_scenarios(args)
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
     args.cache = Path(args.reference_cache) if args.reference_cache else out / "references"
     budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps,
                               "apg": dataclasses.asdict(args.config)}  # fmt: skip
-    rows = [row for name in args.groups for row in _group_rows(name, args, budget)]
+    rows = [row for name, (points, scenarios) in groups.items()
+            for row in _group_rows(name, points, scenarios, args, budget)]  # fmt: skip
     paths = setup.output_paths(out, NAME)
     setup.write_rows_csv(paths["csv"], rows)
     learned = [r for r in rows if r["scheme"].startswith("apg_")]

@@ -38,7 +38,8 @@ AXES = {"cost_vs_bmax": ["B_max"], "state_input_cost": ["B_max"], "throughput": 
 MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGURES,
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
            "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
-           "transfer", "profile_floor", "bench_evaluate")  # fmt: skip
+           "transfer", "profile_floor", "bench_evaluate", "best_learned",
+           "apg_ablation")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -430,6 +431,29 @@ def test_transfer_runs(tmp_path):
     assert (tmp_path / "transfer.csv").stat().st_size > 0
 
 
+@pytest.mark.slow  # three small APG trainings
+def test_apg_ablation_pairs_every_variant_with_the_base_on_common_keys(tmp_path):
+    """A variant whose config equals the base's trains the same agents (the same keys):
+    paired difference exactly 0; another window trains other agents; the paired mean to
+    greedy is the difference of the means (every episode finite, the same episodes)."""
+    payload = importlib.import_module("experiments.apg_ablation").main(
+        ["--quick", "--variant", "{}", "--variant", '{"max_grad_norm": 1.0}', "--variant",
+         '{"window": 4}', "--out", str(tmp_path)]
+    )  # fmt: skip
+    rows = {(r["variant"], r["seed"]): r for r in payload["rows"]}
+    greedy = payload["run"]["budget"]["references"]["greedy"]["cost_mean"]
+    for seed in range(2):
+        base, same = rows[("best", seed)], rows[("max_grad_norm=1.0", seed)]
+        other = rows[("window=4", seed)]
+        assert same["cost_mean"] == base["cost_mean"] and same["vs_base_mean"] == 0.0
+        assert other["cost_mean"] != base["cost_mean"]
+        for row in (base, same, other):
+            assert row["vs_greedy_mean"] == pytest.approx(row["cost_mean"] - greedy, abs=1e-5)
+    windows = [v["config"]["window"] for v in payload["variants"]]
+    assert windows == [16, 16, 4] and payload["variants"][0]["verdict"] == "ties"
+    assert (tmp_path / "apg_ablation.csv").stat().st_size > 0
+
+
 def test_best_learned_k10_budgets_replace_the_groups_axes():
     module = importlib.import_module("experiments.best_learned")
     cases = (([], module.GROUPS["k10"]["axes"]), (["--quick"], {"B_max": (100e3,)}),
@@ -483,7 +507,19 @@ def test_best_learned_reads_its_references_back_and_recomputes_a_tampered_file(
      ("bench_evaluate", ["--devices", "1"], "--devices"),
      ("best_learned", ["--reference-cache", "pyproject.toml"], "--reference-cache"),
      ("best_learned", ["--steps", "1000", "--num-envs", "64"], "--steps / --num-envs"),
-     ("best_learned", ["--num-envs", "0"], "--num-envs")],
+     ("best_learned", ["--num-envs", "0"], "--num-envs"),
+     ("best_learned", ["--groups", "k10", "--k10-b-max", "1e40"], "--k10-b-max"),
+     ("apg_ablation", ["--variant", "[1]"], "--variant '[1]'"),
+     ("apg_ablation", ["--variant", "{window: 8}"], "--variant '{window: 8}'"),
+     ("apg_ablation", ["--variant", '{"hiden": 128}'], """--variant '{"hiden": 128}'"""),
+     ("apg_ablation", ["--variant", '{"learning_rate": NaN}'],
+      """--variant '{"learning_rate": NaN}'"""),
+     ("apg_ablation", ["--variant", '{"window": 2, "hidden": 8}', "--variant",
+                       '{"hidden": 8, "window": 2}'], "--variant"),
+     ("apg_ablation", ["--b-max", "0"], "--b-max"),
+     ("apg_ablation", ["--b-max", "1e40"], "--b-max"),  # not a float32
+     ("apg_ablation", ["--references", "prescient"], "--references"),
+     ("apg_ablation", ["--episodes", "1"], "--episodes")],
 )  # fmt: skip
 def test_scripts_refuse_bad_flags(capsys, script, argv, flag):
     """Bad sizes exit with status 2 and one line naming the flag, before any training."""

@@ -1,0 +1,184 @@
+"""Which APG settings matter? Variants of the default agent at one point, paired with the first.
+
+    python -m experiments.apg_ablation [--quick] [--out DIR] [--seed 0]
+        [--system k10] [--b-max KHZ (100)] [--variant JSON ...] [--seeds 4]
+        [--episodes 1000] [--references greedy]
+
+Each `--variant` is a JSON object of `APGConfig` fields over the preset `best` (`{}` is
+the default agent itself, what `sc3jax train` trains); the first variant is the base.
+Every variant trains `--seeds` agents from the same training keys (`--seed`) in one
+vmapped program, and every agent and every `--references` scheme (causal, registered) is
+evaluated on the same `--episodes` episodes (evaluation key `--seed` + 1, never a
+training key; best_learned's episodes). Reported per variant and seed: the cost, the
+paired difference to the base agent of the same seed (the same training key, so the
+settings are the only difference) and to each reference; per variant, the paired
+difference of its seed-averaged agent to the base's (mean over seeds per episode).
+Default variants: the base, hidden 128, window 32 with twice the env steps (the same
+gradient steps, each seeing twice as far ahead), `anneal_lr`, and learning rate 2e-3.
+Writes apg_ablation.{csv,json} to DIR (runs/apg_ablation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from typing import Any
+
+from experiments import setup
+from sc3jax.agents import APGConfig
+from sc3jax.agents.apg import PRESETS
+from sc3jax.loop.scenario import SYSTEMS
+
+NAME = "apg_ablation"
+DEFAULT_VARIANTS = ('{}', '{"hidden": 128}', '{"window": 32, "total_steps": 4000000}',
+                    '{"anneal_lr": true}', '{"learning_rate": 0.002}')  # fmt: skip
+QUICK_VARIANTS = ("{}", '{"window": 8}')
+#: Quick mode's budget, under every variant's fields: 8 gradient steps of 8 environments.
+QUICK_BASE = {"total_steps": 1024, "num_envs": 8}
+QUICK = {"seeds": 2, "episodes": 8}
+QUICK_POINT = {"system": "paper", "b_max": 50.0}
+FULL_POINT = {"system": "k10", "b_max": 100.0}
+FULL = {"seeds": 4, "episodes": 1000}  # 4 agents: a multiple of 2 cores, none padded
+
+
+def _parse(argv: Sequence[str] | None):
+    def add(p):
+        p.add_argument("--system", default=None, choices=SYSTEMS, help="default k10 (quick: paper)")
+        p.add_argument("--b-max", type=float, default=None, metavar="KHZ",
+                       help="default 100 (quick: 50)")  # fmt: skip
+        p.add_argument("--variant", action="append", default=None, metavar="JSON",
+                       help="APGConfig fields over preset best (repeat; first: base)")  # fmt: skip
+        p.add_argument("--references", nargs="+", default=["greedy"], metavar="SCHEME")
+        for name in FULL:
+            p.add_argument("--" + name, type=int, default=None)
+
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    for name, value in (QUICK if args.quick else FULL).items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+        low = 2 if name == "episodes" else 1
+        if getattr(args, name) < low:
+            setup.usage_error(NAME, f"--{name}: must be >= {low}")
+    point = QUICK_POINT if args.quick else FULL_POINT
+    args.system = args.system or point["system"]
+    args.b_max = point["b_max"] if args.b_max is None else args.b_max
+    args.grid = _grid(args)
+    _check_references(args.references)
+    texts = args.variant or (QUICK_VARIANTS if args.quick else DEFAULT_VARIANTS)
+    args.variants = [_variant(text, args.quick) for text in texts]
+    fields = [v[0] for v in args.variants]
+    if len({json.dumps(f, sort_keys=True) for f in fields}) < len(fields):
+        setup.usage_error(NAME, "--variant: every variant must differ (a repeat pairs to 0)")
+    return args
+
+
+def _grid(args):
+    """The one-point grid (--system, --b-max kHz), checked as a sweep's axis is."""
+    from sc3jax.evaluation.sweep import Grid
+
+    if not 0 < args.b_max < float("inf"):
+        setup.usage_error(NAME, f"--b-max: must be a finite number of kHz > 0, got {args.b_max}")
+    try:
+        return Grid(axes={"B_max": (args.b_max * 1e3,)}, system=args.system)
+    except ValueError as err:
+        setup.usage_error(NAME, f"--b-max: {err}")
+
+
+def _check_references(names: Sequence[str]) -> None:
+    from sc3jax.schemes.registry import BoundScheme, get_scheme, scheme_names
+
+    causal = [n for n in scheme_names() if not isinstance(get_scheme(n), BoundScheme)]
+    for name in names:
+        if name not in causal:
+            setup.usage_error(NAME, f"--references: {name!r} is not a causal registered "
+                                    f"scheme; one of {', '.join(causal)}")  # fmt: skip
+
+
+def _variant(text: str, quick: bool) -> tuple[dict[str, Any], APGConfig]:
+    """(the variant's fields, its checked `APGConfig`: preset best, the quick budget
+    in quick mode, then the fields); a bad one is a usage error naming it."""
+    try:
+        fields = json.loads(text)
+    except json.JSONDecodeError as err:
+        setup.usage_error(NAME, f"--variant {text!r}: not JSON ({err})")
+    if not isinstance(fields, dict):
+        setup.usage_error(NAME, f"--variant {text!r}: must be a JSON object of APGConfig fields")
+    known = {f.name for f in dataclasses.fields(APGConfig)}
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        setup.usage_error(NAME, f"--variant {text!r}: unknown APGConfig field(s) {unknown}; "
+                                f"fields are {sorted(known)}")  # fmt: skip
+    try:
+        config = APGConfig(**{**PRESETS["best"], **(QUICK_BASE if quick else {}), **fields})
+    except (TypeError, ValueError) as err:
+        setup.usage_error(NAME, f"--variant {text!r}: {err}")
+    return fields, config
+
+
+def _label(fields: dict[str, Any]) -> str:
+    """A variant's name in the tables: its fields, or "best" (the preset itself) for none."""
+    return ", ".join(f"{k}={v}" for k, v in fields.items()) or "best"
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    args = _parse(argv)
+    setup.configure_cpu()  # one device per core: `train_many` shards the agents over them
+    (point,) = args.grid.points()
+    try:  # on the host, before anything compiles (configured first: it makes arrays)
+        scenario = args.grid.scenario(point)
+    except ValueError as err:
+        setup.usage_error(NAME, f"--b-max: {err}")
+    import jax
+
+    from sc3jax import agents
+    from sc3jax.evaluation import evaluate, pooled
+    from sc3jax.evaluation.evaluate import paired_difference
+
+    clock = setup.RunClock()
+    out = setup.out_dir(args, NAME)
+    eval_key = jax.random.key(args.seed + 1)
+    refs = {name: evaluate(scenario, name, eval_key, args.episodes, split_episodes=True)
+            for name in args.references}  # fmt: skip
+    keys = jax.random.split(jax.random.key(args.seed), args.seeds)
+    rows, base, summary = [], None, []
+    for fields, config in args.variants:
+        label = _label(fields)
+        with setup.Timer() as timer:
+            states, metrics = agents.train_many(keys, scenario, config)
+            jax.block_until_ready(metrics)
+        results = [evaluate(scenario, scheme, eval_key, args.episodes, split_episodes=True)
+                   for scheme in agents.seed_schemes(states, config, "apg")]  # fmt: skip
+        if base is None:
+            base = results
+        for seed, (result, base_result) in enumerate(zip(results, base, strict=True)):
+            row = {"variant": label, "seed": seed, "cost_mean": result.cost_mean,
+                   "cost_ci95": result.cost_ci95, "diverged": result.diverged}  # fmt: skip
+            for ref_name, ref in (("base", base_result), *refs.items()):
+                diff = paired_difference(result, ref)
+                row[f"vs_{ref_name}_mean"] = diff.diff_mean
+                row[f"vs_{ref_name}_ci95"] = diff.diff_ci95
+                row[f"vs_{ref_name}"] = diff.verdict
+            rows.append(row)
+        averaged = paired_difference(pooled(label, results), pooled("base", base))
+        summary.append({"variant": label, "fields": fields, "config": dataclasses.asdict(config),
+                        "train_seconds": timer.seconds, **averaged.to_dict(),
+                        "verdict": averaged.verdict})  # fmt: skip
+        print(f"{label}: trained {args.seeds} seeds in {timer.seconds:.0f} s; costs "
+              f"{[round(r.cost_mean, 5) for r in results]}; seed-averaged − base "
+              f"{averaged.diff_mean:+.5f} ± {averaged.diff_ci95:.5f} ({averaged.verdict})",
+              flush=True)  # fmt: skip
+    paths = setup.output_paths(out, NAME)
+    setup.write_rows_csv(paths["csv"], rows)
+    references = {name: result.to_dict() for name, result in refs.items()}
+    budget = {"seeds": args.seeds, "episodes": args.episodes, "system": args.system,
+              "B_max": point["B_max"], "references": references}  # fmt: skip
+    payload = {"rows": rows, "variants": summary, "run": clock.info(args.quick, budget),
+               "scenario": scenario.to_dict(), "seed": args.seed}  # fmt: skip
+    setup.write_json(paths["json"], payload)
+    print(f"wrote {paths['csv']} and {paths['json']} in {clock.seconds():.0f} s")
+    return payload
+
+
+if __name__ == "__main__":
+    main()
