@@ -121,6 +121,24 @@ def _label(fields: dict[str, Any]) -> str:
     return ", ".join(f"{k}={v}" for k, v in fields.items()) or "best"
 
 
+def _seed_rows(label: str, results: list, base: list, refs: dict[str, Any]) -> list[dict]:
+    """One row per seed: its cost and its paired differences to the base's agent of the
+    same seed and to every reference (mean, 95% CI, verdict)."""
+    from sc3jax.evaluation.evaluate import paired_difference
+
+    rows = []
+    for seed, (result, base_result) in enumerate(zip(results, base, strict=True)):
+        row = {"variant": label, "seed": seed, "cost_mean": result.cost_mean,
+               "cost_ci95": result.cost_ci95, "diverged": result.diverged}  # fmt: skip
+        for ref_name, ref in (("base", base_result), *refs.items()):
+            diff = paired_difference(result, ref)
+            row[f"vs_{ref_name}_mean"] = diff.diff_mean
+            row[f"vs_{ref_name}_ci95"] = diff.diff_ci95
+            row[f"vs_{ref_name}"] = diff.verdict
+        rows.append(row)
+    return rows
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = _parse(argv)
     setup.configure_cpu()  # one device per core: `train_many` shards the agents over them
@@ -151,15 +169,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                    for scheme in agents.seed_schemes(states, config, "apg")]  # fmt: skip
         if base is None:
             base = results
-        for seed, (result, base_result) in enumerate(zip(results, base, strict=True)):
-            row = {"variant": label, "seed": seed, "cost_mean": result.cost_mean,
-                   "cost_ci95": result.cost_ci95, "diverged": result.diverged}  # fmt: skip
-            for ref_name, ref in (("base", base_result), *refs.items()):
-                diff = paired_difference(result, ref)
-                row[f"vs_{ref_name}_mean"] = diff.diff_mean
-                row[f"vs_{ref_name}_ci95"] = diff.diff_ci95
-                row[f"vs_{ref_name}"] = diff.verdict
-            rows.append(row)
+        rows += _seed_rows(label, results, base, refs)
         averaged = paired_difference(pooled(label, results), pooled("base", base))
         summary.append({"variant": label, "fields": fields, "config": dataclasses.asdict(config),
                         "train_seconds": timer.seconds, **averaged.to_dict(),
