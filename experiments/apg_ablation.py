@@ -86,11 +86,11 @@ def _grid(args):
 
 
 def _check_references(names: Sequence[str]) -> None:
-    from sc3jax.schemes.registry import BoundScheme, get_scheme, scheme_names
+    from sc3jax.schemes.registry import causal_scheme_names, is_causal_scheme
 
-    causal = [n for n in scheme_names() if not isinstance(get_scheme(n), BoundScheme)]
+    causal = causal_scheme_names()
     for name in names:
-        if name not in causal:
+        if not is_causal_scheme(name):
             setup.usage_error(NAME, f"--references: {name!r} is not a causal registered "
                                     f"scheme; one of {', '.join(causal)}")  # fmt: skip
 

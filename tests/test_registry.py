@@ -41,6 +41,15 @@ def test_builtin_schemes_in_table_order():
     assert schemes.get_scheme("full") is schemes.reference.full
 
 
+def test_causal_schemes_are_the_registered_ones_without_the_bound(scheme_registry):
+    from sc3jax.schemes.registry import causal_scheme_names, is_causal_scheme
+
+    assert causal_scheme_names() == tuple(n for n in schemes.scheme_names() if n != "prescient")
+    assert not is_causal_scheme("prescient") and not is_causal_scheme("nope")
+    schemes.register("half")(lambda key, state, scenario: scenario.B_max / 2)
+    assert is_causal_scheme("half") and causal_scheme_names()[-1] == "half"
+
+
 def test_register_a_scheme(scheme_registry):
     @schemes.register("half")
     def half(key, state, scenario):

@@ -83,7 +83,7 @@ from sc3jax.loop.reward import cost_floor
 from sc3jax.loop.scenario import Scenario
 from sc3jax.loop.wrappers import action_to_bandwidth, shares_to_action, with_auto_reset
 from sc3jax.schemes import planning
-from sc3jax.schemes.registry import BoundScheme, Scheme, get_scheme, scheme_names
+from sc3jax.schemes.registry import Scheme, causal_scheme_names, get_scheme, is_causal_scheme
 
 Array = jax.Array
 Params = Any
@@ -140,19 +140,19 @@ class APGConfig:
         check = ConfigChecker(self)
         check.ints(("total_steps", "num_envs", "window", "hidden"), 1)
         check.ints(("progress_every", "distill_steps"), 0)
-        if not _is_causal_scheme(self.teacher):  # the list of names only for the message
+        if not is_causal_scheme(self.teacher):  # the list of names only for the message
             check.require(
                 False,
                 "teacher",
-                f"must be a causal registered scheme ({', '.join(_causal_names())})",
+                f"must be a causal registered scheme ({', '.join(causal_scheme_names())})",
             )
         check.bools(("normalize_obs", "anneal_lr"))
         check.choice("network", NETWORKS)
         check.unnormalised_tokens()
         if self.prior:
             check.require(self.network == "tokens", "prior", "needs network 'tokens'")
-            names = ", ".join(_causal_names())
-            check.require(_is_causal_scheme(self.prior), "prior",
+            names = ", ".join(causal_scheme_names())
+            check.require(is_causal_scheme(self.prior), "prior",
                           f"must be '' or a causal registered scheme ({names})")  # fmt: skip
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
         check.require(
@@ -416,16 +416,6 @@ def distill_step(
                    + jnp.mean(records["expected_cost"])}  # fmt: skip
 
 
-def _causal_names() -> list[str]:
-    return [name for name in scheme_names() if _is_causal_scheme(name)]
-
-
-def _is_causal_scheme(name: Any) -> bool:
-    """A registered scheme that allocates from the past alone (not a bound that plans
-    whole episodes): what a DAgger teacher must be."""
-    return name in scheme_names() and not isinstance(get_scheme(name), BoundScheme)
-
-
 @functools.partial(jax.jit, static_argnames=("config", "teacher", "updates"))
 def distill(
     key: Array, scenario: Scenario, config: APGConfig, teacher: str = "mpc", updates: int = 50
@@ -438,7 +428,7 @@ def distill(
     Returns:
       (train state, metrics (updates,): distill_loss, expected_cost of the rollouts).
     """
-    if not _is_causal_scheme(teacher):
+    if not is_causal_scheme(teacher):
         raise ValueError(f"teacher: must be a causal scheme (e.g. mpc, greedy), got {teacher!r}")
     step = lambda s, _: distill_step(s, scenario, config, get_scheme(teacher))  # noqa: E731
     return jax.lax.scan(step, init_state(key, scenario, config), None, length=updates)

@@ -160,6 +160,18 @@ class BoundScheme:
         return self.factory(self.params)
 
 
+def is_causal_scheme(name: Any) -> bool:
+    """A registered scheme that allocates from the past alone (not a `BoundScheme` that
+    plans whole episodes): what a DAgger teacher, a residual prior or a reference of a
+    causal comparison must be."""
+    return name in SCHEMES and not isinstance(get_scheme(name), BoundScheme)
+
+
+def causal_scheme_names() -> tuple[str, ...]:
+    """The registered causal schemes (`is_causal_scheme`), in registration order."""
+    return tuple(name for name in SCHEMES if is_causal_scheme(name))
+
+
 def is_non_causal(bound: BoundScheme) -> bool:
     """Whether `bound` plans per episode from the episode's key (e.g. `prescient`)."""
     return hasattr(bound.factory, "for_episode")
