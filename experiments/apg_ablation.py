@@ -2,17 +2,20 @@
 
     python -m experiments.apg_ablation [--quick] [--out DIR] [--seed 0]
         [--system k10] [--b-max KHZ (100)] [--variant JSON ...] [--seeds 4]
-        [--episodes 1000] [--references greedy]
+        [--episodes 1000] [--references greedy] [--reference-cache DIR]
 
 Each `--variant` is a JSON object of `APGConfig` fields over the preset `best` (`{}` is
 the default agent itself, what `sc3jax train` trains); the first variant is the base.
 Every variant trains `--seeds` agents from the same training keys (`--seed`) in one
 vmapped program, and every agent and every `--references` scheme (causal, registered) is
 evaluated on the same `--episodes` episodes (evaluation key `--seed` + 1, never a
-training key; best_learned's episodes). Reported per variant and seed: the cost, the
-paired difference to the base agent of the same seed (the same training key, so the
-settings are the only difference) and to each reference; per variant, the paired
-difference of its seed-averaged agent to the base's (mean over seeds per episode).
+training key; best_learned's episodes), the references read from `--reference-cache`
+(default DIR/references; best_learned's cache: the same point, schemes in the same
+order, key and episodes read its files back, e.g. its K = 10 mpc). Reported per variant
+and seed: the cost, the paired difference to the base agent of the same seed (the same
+training key, so the settings are the only difference) and to each reference; per
+variant, the paired difference of its seed-averaged agent to the base's (mean over seeds
+per episode).
 Default variants: the base, hidden 128, window 32 with twice the env steps (the same
 gradient steps, each seeing twice as far ahead), `anneal_lr`, and learning rate 2e-3.
 Writes apg_ablation.{csv,json} to DIR (runs/apg_ablation).
@@ -25,7 +28,7 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from experiments import setup
+from experiments import setup, sweeps
 from sc3jax.agents import APGConfig
 from sc3jax.agents.apg import PRESETS
 from sc3jax.loop.scenario import SYSTEMS
@@ -50,6 +53,7 @@ def _parse(argv: Sequence[str] | None):
         p.add_argument("--variant", action="append", default=None, metavar="JSON",
                        help="APGConfig fields over preset best (repeat; first: base)")  # fmt: skip
         p.add_argument("--references", nargs="+", default=["greedy"], metavar="SCHEME")
+        sweeps.add_reference_cache_arg(p)
         for name in FULL:
             p.add_argument("--" + name, type=int, default=None)
 
@@ -65,6 +69,7 @@ def _parse(argv: Sequence[str] | None):
     args.b_max = point["b_max"] if args.b_max is None else args.b_max
     args.grid = _grid(args)
     _check_references(args.references)
+    sweeps.check_reference_cache(NAME, args.reference_cache)
     texts = args.variant or (QUICK_VARIANTS if args.quick else DEFAULT_VARIANTS)
     args.variants = [_variant(text, args.quick) for text in texts]
     fields = [v[0] for v in args.variants]
@@ -156,8 +161,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
     eval_key = jax.random.key(args.seed + 1)
-    refs = {name: evaluate(scenario, name, eval_key, args.episodes, split_episodes=True)
-            for name in args.references}  # fmt: skip
+    cache = sweeps.reference_cache_dir(args, out)
+    refs, read = sweeps.cached_references(scenario, args.references, args.seed + 1,
+                                          args.episodes, cache)  # fmt: skip
+    print(f"references {', '.join(refs)}: {'read back from' if read else 'written to'} {cache}")
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)
     rows, base, summary = [], None, []
     for fields, config in args.variants:
@@ -182,7 +189,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     setup.write_rows_csv(paths["csv"], rows)
     references = {name: result.to_dict() for name, result in refs.items()}
     budget = {"seeds": args.seeds, "episodes": args.episodes, "system": args.system,
-              "B_max": point["B_max"], "references": references}  # fmt: skip
+              "B_max": point["B_max"], "references": references,
+              "references_read": read}  # fmt: skip
     payload = {"rows": rows, "variants": summary, "run": clock.info(args.quick, budget),
                "scenario": scenario.to_dict(), "seed": args.seed}  # fmt: skip
     setup.write_json(paths["json"], payload)

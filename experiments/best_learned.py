@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 from experiments import setup, sweeps
@@ -72,8 +71,7 @@ def _parse(argv: Sequence[str] | None):
             help="leave prescient out (no gaps; it dominates the time at K = 10)",
         )
         p.add_argument("--anneal-lr", action="store_true", help="APGConfig(anneal_lr=True)")
-        p.add_argument("--reference-cache", default=None, metavar="DIR",
-                       help="the references' results (default OUT/references)")  # fmt: skip
+        sweeps.add_reference_cache_arg(p)
         p.add_argument("--k10-b-max", type=float, nargs="+", default=None, metavar="KHZ",
                        help="the k10 group's budgets (default 75 100 150 200)")  # fmt: skip
         for name in FULL:
@@ -87,12 +85,7 @@ def _parse(argv: Sequence[str] | None):
         low = 2 if "episodes" in name else 0 if name == "distill_steps" else 1
         if getattr(args, name) < low:
             setup.usage_error(NAME, f"--{name.replace('_', '-')}: must be >= {low}")
-    if (
-        args.reference_cache
-        and Path(args.reference_cache).exists()
-        and not Path(args.reference_cache).is_dir()
-    ):
-        setup.usage_error(NAME, f"--reference-cache: {args.reference_cache} is not a directory")
+    sweeps.check_reference_cache(NAME, args.reference_cache)
     if args.k10_b_max is not None and not all(0 < khz < float("inf") for khz in args.k10_b_max):
         setup.usage_error(NAME, "--k10-b-max: every budget must be a finite number of kHz > 0")
     args.config = apg_config(args)
@@ -113,30 +106,6 @@ def group_axes(name: str, args) -> dict[str, tuple[float, ...]]:
     if name == "k10" and args.k10_b_max is not None:
         return {"B_max": tuple(khz * 1e3 for khz in args.k10_b_max)}
     return QUICK_AXES[name] if args.quick else GROUPS[name]["axes"]
-
-
-def references(scenario, names: Sequence[str], eval_seed: int, episodes: int,
-               cache: Path) -> tuple[dict[str, Any], bool]:  # fmt: skip
-    """The results of the schemes `names` at one point (`evaluate_many` with key
-    `eval_seed`), read from the file in `cache` that an earlier run with the same settings
-    wrote, else evaluated and written there; and whether they were read."""
-    import jax
-
-    from sc3jax.evaluation import EvalResult, evaluate_many
-    from sc3jax.evaluation.sweep import read_chunk, scheme_settings, write_chunk
-
-    settings = {"scenario": scenario.to_dict(), "schemes": list(names), "eval_seed": eval_seed,
-                "episodes": episodes, "settings": [scheme_settings(n) for n in names]}  # fmt: skip
-    fingerprint = sweeps.settings_hash(settings)
-    path = cache / f"{fingerprint}.json"
-    saved = read_chunk(path, fingerprint)
-    if saved is not None:
-        return {row["scheme"]: EvalResult.from_record(row) for row in saved}, True
-    results = evaluate_many(scenario, names, jax.random.key(eval_seed), episodes,
-                            split_episodes=True)  # fmt: skip
-    cache.mkdir(parents=True, exist_ok=True)
-    write_chunk(path, fingerprint, [r.to_record() for r in results.values()])
-    return results, False
 
 
 def group_scenarios(args) -> dict[str, tuple[list[dict[str, Any]], list[Any]]]:
@@ -191,7 +160,8 @@ def _group_rows(name: str, points: list[dict[str, Any]], scenarios: list[Any], a
     for i, (point, scenario) in enumerate(zip(points, scenarios, strict=True)):
         evaluated = REFERENCES if args.no_bound else (*REFERENCES, BOUND)
         with setup.Timer() as t:
-            refs, read = references(scenario, evaluated, args.seed + 1, episodes, args.cache)
+            refs, read = sweeps.cached_references(scenario, evaluated, args.seed + 1, episodes,
+                                                  args.cache)  # fmt: skip
         reused += read
         bound = None if args.no_bound else refs[BOUND].cost_mean
         for r in evaluated:
@@ -235,7 +205,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     groups = group_scenarios(args)
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
-    args.cache = Path(args.reference_cache) if args.reference_cache else out / "references"
+    args.cache = sweeps.reference_cache_dir(args, out)
     budget: dict[str, Any] = {"seeds": args.seeds, "steps": args.steps,
                               "apg": dataclasses.asdict(args.config)}  # fmt: skip
     rows = [row for name, (points, scenarios) in groups.items()

@@ -21,6 +21,7 @@ import dataclasses
 import hashlib
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -137,6 +138,47 @@ class SweepResult:
     sweep_dir: Path
     seconds: float
     reused: bool  # chunks came from another figure's directory
+
+
+def add_reference_cache_arg(p: argparse.ArgumentParser) -> None:
+    """`--reference-cache DIR`: where `cached_references` keeps the references' results."""
+    p.add_argument("--reference-cache", default=None, metavar="DIR",
+                   help="the references' results (default OUT/references)")  # fmt: skip
+
+
+def check_reference_cache(script: str, path: str | None) -> None:
+    """A `--reference-cache` that exists but is not a directory is a usage error."""
+    if path and Path(path).exists() and not Path(path).is_dir():
+        setup.usage_error(script, f"--reference-cache: {path} is not a directory")
+
+
+def reference_cache_dir(args: argparse.Namespace, out: Path) -> Path:
+    """`--reference-cache`, else `out`/references."""
+    return Path(args.reference_cache) if args.reference_cache else out / "references"
+
+
+def cached_references(scenario, names: Sequence[str], eval_seed: int, episodes: int,
+               cache: Path) -> tuple[dict[str, Any], bool]:  # fmt: skip
+    """The results of the schemes `names` at one point (`evaluate_many` with key
+    `eval_seed`), read from the file in `cache` that an earlier run with the same settings
+    wrote, else evaluated and written there; and whether they were read."""
+    import jax
+
+    from sc3jax.evaluation import EvalResult, evaluate_many
+    from sc3jax.evaluation.sweep import read_chunk, scheme_settings, write_chunk
+
+    settings = {"scenario": scenario.to_dict(), "schemes": list(names), "eval_seed": eval_seed,
+                "episodes": episodes, "settings": [scheme_settings(n) for n in names]}  # fmt: skip
+    fingerprint = settings_hash(settings)
+    path = cache / f"{fingerprint}.json"
+    saved = read_chunk(path, fingerprint)
+    if saved is not None:
+        return {row["scheme"]: EvalResult.from_record(row) for row in saved}, True
+    results = evaluate_many(scenario, names, jax.random.key(eval_seed), episodes,
+                            split_episodes=True)  # fmt: skip
+    cache.mkdir(parents=True, exist_ok=True)
+    write_chunk(path, fingerprint, [r.to_record() for r in results.values()])
+    return results, False
 
 
 def figure_sweep(

@@ -452,6 +452,8 @@ def test_apg_ablation_pairs_every_variant_with_the_base_on_common_keys(tmp_path)
     windows = [v["config"]["window"] for v in payload["variants"]]
     assert windows == [16, 16, 4] and payload["variants"][0]["verdict"] == "ties"
     assert (tmp_path / "apg_ablation.csv").stat().st_size > 0
+    assert payload["run"]["budget"]["references_read"] is False  # written for a rerun:
+    assert len(list((tmp_path / "references").iterdir())) == 1  # one file for the point
 
 
 def test_best_learned_k10_budgets_replace_the_groups_axes():
@@ -464,22 +466,20 @@ def test_best_learned_k10_budgets_replace_the_groups_axes():
     assert paper == module.GROUPS["paper"]["axes"]  # only the k10 group's budgets
 
 
-def test_best_learned_reads_its_references_back_and_recomputes_a_tampered_file(
-    tmp_path, monkeypatch
-):
-    module = importlib.import_module("experiments.best_learned")
+def test_cached_references_are_read_back_and_a_tampered_file_recomputed(tmp_path, monkeypatch):
+    module = importlib.import_module("experiments.sweeps")
     import numpy as np
 
     from sc3jax import evaluation, paper_scenario
 
     scenario = paper_scenario(B_max=40e3, horizon=20)
     names = ("equal", "sensing")
-    first, read = module.references(scenario, names, 5, 4, tmp_path)
+    first, read = module.cached_references(scenario, names, 5, 4, tmp_path)
     assert not read and list(first) == list(names)
     (path,) = tmp_path.iterdir()
     real = evaluation.evaluate_many
     monkeypatch.setattr(evaluation, "evaluate_many", lambda *a: pytest.fail("evaluated again"))
-    again, read = module.references(scenario, names, 5, 4, tmp_path)
+    again, read = module.cached_references(scenario, names, 5, 4, tmp_path)
     assert read
     for name in names:  # what pairs again: every per-episode cost, in its dtype
         np.testing.assert_array_equal(again[name].episode_cost, first[name].episode_cost)
@@ -490,10 +490,10 @@ def test_best_learned_reads_its_references_back_and_recomputes_a_tampered_file(
     saved["rows"][0]["episode_cost"][0] += 1.0
     path.write_text(json.dumps(saved))
     with pytest.warns(UserWarning, match="do not match their hash"):
-        redone, read = module.references(scenario, names, 5, 4, tmp_path)
+        redone, read = module.cached_references(scenario, names, 5, 4, tmp_path)
     assert not read
     np.testing.assert_array_equal(redone["equal"].episode_cost, first["equal"].episode_cost)
-    _, read = module.references(scenario, names, 6, 4, tmp_path)  # another key: its own file
+    _, read = module.cached_references(scenario, names, 6, 4, tmp_path)  # another key: its own file
     assert not read and len(list(tmp_path.iterdir())) == 2
 
 
@@ -506,6 +506,7 @@ def test_best_learned_reads_its_references_back_and_recomputes_a_tampered_file(
      ("tune_ppo", ["--batches", "0"], "--batches"),
      ("bench_evaluate", ["--devices", "1"], "--devices"),
      ("best_learned", ["--reference-cache", "pyproject.toml"], "--reference-cache"),
+     ("apg_ablation", ["--reference-cache", "pyproject.toml"], "--reference-cache"),
      ("best_learned", ["--steps", "1000", "--num-envs", "64"], "--steps / --num-envs"),
      ("best_learned", ["--num-envs", "0"], "--num-envs"),
      ("best_learned", ["--groups", "k10", "--k10-b-max", "1e40"], "--k10-b-max"),
