@@ -158,7 +158,7 @@ def reference_cache_dir(args: argparse.Namespace, out: Path) -> Path:
 
 
 def cached_references(scenario, names: Sequence[str], eval_seed: int, episodes: int,
-               cache: Path) -> tuple[dict[str, Any], bool]:  # fmt: skip
+                      cache: Path) -> tuple[dict[str, Any], bool]:  # fmt: skip
     """The results of the schemes `names` at one point (`evaluate_many` with key
     `eval_seed`), read from the file in `cache` that an earlier run with the same settings
     wrote, else evaluated and written there; and whether they were read."""
