@@ -140,20 +140,16 @@ class APGConfig:
         check = ConfigChecker(self)
         check.ints(("total_steps", "num_envs", "window", "hidden"), 1)
         check.ints(("progress_every", "distill_steps"), 0)
-        if not is_causal_scheme(self.teacher):  # the list of names only for the message
-            check.require(
-                False,
-                "teacher",
-                f"must be a causal registered scheme ({', '.join(causal_scheme_names())})",
-            )
+        causal = ", ".join(causal_scheme_names())
+        check.require(is_causal_scheme(self.teacher), "teacher",
+                      f"must be a causal registered scheme ({causal})")  # fmt: skip
         check.bools(("normalize_obs", "anneal_lr"))
         check.choice("network", NETWORKS)
         check.unnormalised_tokens()
         if self.prior:
             check.require(self.network == "tokens", "prior", "needs network 'tokens'")
-            names = ", ".join(causal_scheme_names())
             check.require(is_causal_scheme(self.prior), "prior",
-                          f"must be '' or a causal registered scheme ({names})")  # fmt: skip
+                          f"must be '' or a causal registered scheme ({causal})")  # fmt: skip
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
         check.require(
             self.total_steps >= self.batch_size,
