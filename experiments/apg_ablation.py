@@ -160,9 +160,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
-    eval_key = jax.random.key(args.seed + 1)
+    eval_seed = args.seed + 1  # the agents' and the references' episodes
+    eval_key = jax.random.key(eval_seed)
     cache = sweeps.reference_cache_dir(args, out)
-    refs, read = sweeps.cached_references(scenario, args.references, args.seed + 1,
+    refs, read = sweeps.cached_references(scenario, args.references, eval_seed,
                                           args.episodes, cache)  # fmt: skip
     print(f"references {', '.join(refs)}: {'read back from' if read else 'written to'} {cache}")
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)

@@ -155,12 +155,13 @@ def _group_rows(name: str, points: list[dict[str, Any]], scenarios: list[Any], a
             f"{len(points)} x {seeds} agents in {distill_timer.seconds:.0f} s",
             flush=True,
         )
-    eval_key = jax.random.key(args.seed + 1)
+    eval_seed = args.seed + 1  # the agents' and the references' episodes
+    eval_key = jax.random.key(eval_seed)
     rows, reused = [], 0
     for i, (point, scenario) in enumerate(zip(points, scenarios, strict=True)):
         evaluated = REFERENCES if args.no_bound else (*REFERENCES, BOUND)
         with setup.Timer() as t:
-            refs, read = sweeps.cached_references(scenario, evaluated, args.seed + 1, episodes,
+            refs, read = sweeps.cached_references(scenario, evaluated, eval_seed, episodes,
                                                   args.cache)  # fmt: skip
         reused += read
         bound = None if args.no_bound else refs[BOUND].cost_mean
