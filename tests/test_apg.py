@@ -105,14 +105,16 @@ def test_non_finite_gradient_skips_the_step():
     assert np.all(np.asarray(updates["w"]) < 0)
 
 
-@pytest.mark.parametrize("distill_steps", [0, 2])
-def test_annealed_step_size_falls_linearly_to_zero(distill_steps):
+@pytest.mark.parametrize(("distill_steps", "distill_epochs"), [(0, 1), (2, 1), (2, 3)])
+def test_annealed_step_size_falls_linearly_to_zero(distill_steps, distill_epochs):
     """With a constant gradient Adam's bias-corrected step is −lr·sign(g), so under
-    `anneal_lr` the k-th update is −lr (1 − k/N) over N = distill + gradient steps, and
-    0 from there on; without it every update is −lr."""
-    base = {"total_steps": 4 * 15, "learning_rate": 0.1, "distill_steps": distill_steps}
+    `anneal_lr` the k-th update is −lr (1 − k/N) over N = distill steps × epochs +
+    gradient steps, and 0 from there on; without it every update is −lr."""
+    base = {"total_steps": 4 * 15, "learning_rate": 0.1, "distill_steps": distill_steps,
+            "distill_epochs": distill_epochs}  # fmt: skip
     config = apg.APGConfig(anneal_lr=True, **base, **SMALL)
-    total = distill_steps + config.num_updates
+    total = distill_steps * distill_epochs + config.num_updates
+    assert config.optimizer_steps == total
     params = {"w": jnp.ones(2)}
     for anneal, expected in ((True, [0.1 * (1 - k / total) for k in range(total + 2)]),
                              (False, [0.1] * (total + 2))):  # fmt: skip
@@ -136,6 +138,8 @@ def test_config_is_checked():
         apg.APGConfig(learning_rate=float("nan"))
     with pytest.raises(ValueError, match=r"APGConfig.distill_steps: must be an int >= 0"):
         apg.APGConfig(distill_steps=-1)
+    with pytest.raises(ValueError, match=r"APGConfig.distill_epochs: must be an int >= 1"):
+        apg.APGConfig(distill_epochs=0)
     with pytest.raises(ValueError, match=r"APGConfig.anneal_lr"):
         apg.APGConfig(anneal_lr=1)
     for teacher in ("prescient", "nope", 3):  # a bound plans whole episodes: no teacher
@@ -237,6 +241,22 @@ def test_distilled_actor_reproduces_the_teacher_on_held_out_states():
     assert int(tuned.update) == config.num_updates
     with pytest.raises(ValueError, match="teacher: must be a causal scheme"):
         apg.distill(jax.random.key(0), s, config, teacher="prescient", updates=1)
+
+
+def test_more_epochs_per_dagger_step_fit_the_teacher_closer_per_label():
+    """`distill_epochs`: E Adam steps on each DAgger step's labels. A step's loss is
+    recorded before its first Adam step, on states the actor has not been fitted to (a
+    held-out measure): equal for 1 and 4 epochs at step 0 (the same fresh actor and
+    labels), and after the same 10 steps (as many teacher labels) at most half with 4."""
+    s = paper_scenario(B_max=50e3)
+    config = apg.APGConfig(total_steps=8 * 4, num_envs=8, window=4)
+    losses = []
+    for epochs in (1, 4):
+        tuned = dataclasses.replace(config, distill_epochs=epochs)
+        _, metrics = apg.distill(jax.random.key(0), s, tuned, teacher="greedy", updates=10)
+        losses.append(np.asarray(metrics["distill_loss"]))
+    np.testing.assert_allclose(losses[0][0], losses[1][0], rtol=1e-4)
+    assert losses[1][-3:].mean() < 0.5 * losses[0][-3:].mean(), losses
 
 
 @pytest.mark.slow  # compiles the distillation (greedy teacher), the trainer and its segments

@@ -130,6 +130,8 @@ class APGConfig:
     # DAgger steps from the causal scheme `teacher` before the analytic gradient (0: none;
     # their env steps come on top of total_steps): learn the planner, then fine-tune
     distill_steps: int = 0
+    # Adam steps on each DAgger step's labels: more learning per costly teacher label
+    distill_epochs: int = 1
     teacher: str = "mpc"
     network: str = "three_path"  # NETWORKS
     # a causal scheme whose allocation the token actor corrects (residual policy, model
@@ -140,6 +142,7 @@ class APGConfig:
         check = ConfigChecker(self)
         check.ints(("total_steps", "num_envs", "window", "hidden"), 1)
         check.ints(("progress_every", "distill_steps"), 0)
+        check.ints(("distill_epochs",), 1)
         causal = ", ".join(causal_scheme_names())
         check.require(is_causal_scheme(self.teacher), "teacher",
                       f"must be a causal registered scheme ({causal})")  # fmt: skip
@@ -167,6 +170,11 @@ class APGConfig:
         """Gradient steps: total_steps // (num_envs · window)."""
         return self.total_steps // self.batch_size
 
+    @property
+    def optimizer_steps(self) -> int:
+        """Adam steps of a run: the distillation's and the gradient steps."""
+        return self.distill_steps * self.distill_epochs + self.num_updates
+
 
 @struct.dataclass
 class TrainState:
@@ -187,7 +195,7 @@ def make_optimizer(config: APGConfig) -> optax.GradientTransformation:
     decayed linearly to 0 over every step; non-finite gradients skip the step."""
     lr: Any = config.learning_rate
     if config.anneal_lr:
-        lr = optax.linear_schedule(lr, 0.0, config.distill_steps + config.num_updates)
+        lr = optax.linear_schedule(lr, 0.0, config.optimizer_steps)
     inner = optax.chain(
         optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=config.adam_eps)
     )
@@ -302,26 +310,31 @@ def _window_keys(key: Array, config: APGConfig) -> Array:
     return jax.random.split(key, config.batch_size).reshape(config.window, config.num_envs)
 
 
+def _adam_step(
+    params: Params, opt_state: Any, grads: Params, config: APGConfig
+) -> tuple[Params, Any]:
+    """One step of `make_optimizer` (clipped Adam, skipped where not finite) on `grads`."""
+    updates, opt_state = make_optimizer(config).update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
 def _after_window(
     state: TrainState,
-    grads: Params,
     env_state: EnvState,
     records: dict[str, Array],
     key: Array,
     config: APGConfig,
 ) -> tuple[TrainState, Array, Array]:
-    """The state after a window and one Adam step on `grads` (observation statistics,
-    episode counters, environments, key; `update` unchanged), and per cycle the return and
-    length of each episode that ended there."""
-    updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.actor_params)
+    """The state after a window (observation statistics, episode counters, environments,
+    key; parameters and `update` unchanged), and per cycle the return and length of each
+    episode that ended there."""
     stats = state.obs_stats
     if config.normalize_obs:
         stats = stats.update(jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]),
                                           records["obs"]))  # fmt: skip
     ep_ret, ep_len, finished_ret, finished_len = _episode_returns(state, records)
-    state = state.replace(actor_params=optax.apply_updates(state.actor_params, updates),
-                          opt_state=opt_state, obs_stats=stats, env_state=env_state,
-                          episode_return=ep_ret, episode_length=ep_len, key=key)  # fmt: skip
+    state = state.replace(obs_stats=stats, env_state=env_state, episode_return=ep_ret,
+                          episode_length=ep_len, key=key)  # fmt: skip
     return state, finished_ret, finished_len
 
 
@@ -335,8 +348,10 @@ def update_step(
         state.actor_params, state.obs_stats, state.env_state, _window_keys(k_env, config),
         scenario, config,
     )  # fmt: skip
-    state, finished_ret, finished_len = _after_window(state, grads, env_state, records, key,
-                                                      config)  # fmt: skip
+    params, opt_state = _adam_step(state.actor_params, state.opt_state, grads, config)
+    state, finished_ret, finished_len = _after_window(
+        state.replace(actor_params=params, opt_state=opt_state), env_state, records, key, config
+    )
     state = state.replace(update=state.update + 1)
     dtype = loss.dtype
     grad_norm = optax.tree.norm(grads)
@@ -388,8 +403,9 @@ def distill_step(
 ) -> tuple[TrainState, dict[str, Array]]:
     """One DAgger step: the current actor drives the environments for a window (as in
     `update_step`); the teacher (a planner, e.g. mpc) labels every visited state with its
-    bandwidth shares; one Adam step on the mean squared difference between the actor's
-    shares (a_k + 1) / Σ(a_i + 1) and the teacher's B_k / Σ B_i."""
+    bandwidth shares; `config.distill_epochs` Adam steps on the mean squared difference
+    between the actor's shares (a_k + 1) / Σ(a_i + 1) and the teacher's B_k / Σ B_i on
+    those labels (`distill_loss`: before the first)."""
     key, k_env, k_teacher = jax.random.split(state.key, 3)
     keys = _window_keys(k_env, config)
     _, (env_state, records) = window_loss(
@@ -406,9 +422,17 @@ def distill_step(
         shares = action_to_bandwidth(action, 1.0)
         return jnp.mean(jnp.sum((shares - target) ** 2, axis=-1))
 
-    value, grads = jax.value_and_grad(loss)(state.actor_params)
-    state, _, _ = _after_window(state, grads, env_state, records, key, config)
-    return state, {"distill_loss": value, "expected_cost": cost_floor(scenario)
+    def epoch(carry: tuple[Params, Any], _) -> tuple[tuple[Params, Any], Array]:
+        value, grads = jax.value_and_grad(loss)(carry[0])
+        return _adam_step(*carry, grads, config), value
+
+    (params, opt_state), values = jax.lax.scan(
+        epoch, (state.actor_params, state.opt_state), None, length=config.distill_epochs
+    )
+    state, _, _ = _after_window(
+        state.replace(actor_params=params, opt_state=opt_state), env_state, records, key, config
+    )
+    return state, {"distill_loss": values[0], "expected_cost": cost_floor(scenario)
                    + jnp.mean(records["expected_cost"])}  # fmt: skip
 
 
