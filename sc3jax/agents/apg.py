@@ -140,9 +140,8 @@ class APGConfig:
 
     def __post_init__(self) -> None:
         check = ConfigChecker(self)
-        check.ints(("total_steps", "num_envs", "window", "hidden"), 1)
+        check.ints(("total_steps", "num_envs", "window", "hidden", "distill_epochs"), 1)
         check.ints(("progress_every", "distill_steps"), 0)
-        check.ints(("distill_epochs",), 1)
         causal = ", ".join(causal_scheme_names())
         check.require(is_causal_scheme(self.teacher), "teacher",
                       f"must be a causal registered scheme ({causal})")  # fmt: skip
