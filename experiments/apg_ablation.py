@@ -67,27 +67,28 @@ def _parse(argv: Sequence[str] | None):
     point = QUICK_POINT if args.quick else FULL_POINT
     args.system = args.system or point["system"]
     args.b_max = point["b_max"] if args.b_max is None else args.b_max
-    args.grid = _grid(args)
+    args.grid = one_point_grid(args.system, args.b_max)
     _check_references(args.references)
     sweeps.check_reference_cache(NAME, args.reference_cache)
     texts = args.variant or (QUICK_VARIANTS if args.quick else DEFAULT_VARIANTS)
-    args.variants = [_variant(text, args.quick) for text in texts]
+    args.variants = [parse_variant(text, QUICK_BASE if args.quick else {}) for text in texts]
     fields = [v[0] for v in args.variants]
     if len({json.dumps(f, sort_keys=True) for f in fields}) < len(fields):
         setup.usage_error(NAME, "--variant: every variant must differ (a repeat pairs to 0)")
     return args
 
 
-def _grid(args):
-    """The one-point grid (--system, --b-max kHz), checked as a sweep's axis is."""
+def one_point_grid(system: str, b_max_khz: float, script: str = NAME):
+    """The one-point grid (--system, --b-max kHz), checked as a sweep's axis is; a bad
+    value is `script`'s usage error."""
     from sc3jax.evaluation.sweep import Grid
 
-    if not 0 < args.b_max < float("inf"):
-        setup.usage_error(NAME, f"--b-max: must be a finite number of kHz > 0, got {args.b_max}")
+    if not 0 < b_max_khz < float("inf"):
+        setup.usage_error(script, f"--b-max: must be a finite number of kHz > 0, got {b_max_khz}")
     try:
-        return Grid(axes={"B_max": (args.b_max * 1e3,)}, system=args.system)
+        return Grid(axes={"B_max": (b_max_khz * 1e3,)}, system=system)
     except ValueError as err:
-        setup.usage_error(NAME, f"--b-max: {err}")
+        setup.usage_error(script, f"--b-max: {err}")
 
 
 def _check_references(names: Sequence[str]) -> None:
@@ -100,24 +101,26 @@ def _check_references(names: Sequence[str]) -> None:
                                     f"scheme; one of {', '.join(causal)}")  # fmt: skip
 
 
-def _variant(text: str, quick: bool) -> tuple[dict[str, Any], APGConfig]:
-    """(the variant's fields, its checked `APGConfig`: preset best, the quick budget
-    in quick mode, then the fields); a bad one is a usage error naming it."""
+def parse_variant(
+    text: str, base: dict[str, Any] | None = None, script: str = NAME
+) -> tuple[dict[str, Any], APGConfig]:
+    """(the variant's fields, its checked `APGConfig`: preset best, then `base` (e.g. the
+    quick budget), then the fields); a bad one is `script`'s usage error naming it."""
     try:
         fields = json.loads(text)
     except json.JSONDecodeError as err:
-        setup.usage_error(NAME, f"--variant {text!r}: not JSON ({err})")
+        setup.usage_error(script, f"--variant {text!r}: not JSON ({err})")
     if not isinstance(fields, dict):
-        setup.usage_error(NAME, f"--variant {text!r}: must be a JSON object of APGConfig fields")
+        setup.usage_error(script, f"--variant {text!r}: must be a JSON object of APGConfig fields")
     known = {f.name for f in dataclasses.fields(APGConfig)}
     unknown = sorted(set(fields) - known)
     if unknown:
-        setup.usage_error(NAME, f"--variant {text!r}: unknown APGConfig field(s) {unknown}; "
-                                f"fields are {sorted(known)}")  # fmt: skip
+        setup.usage_error(script, f"--variant {text!r}: unknown APGConfig field(s) {unknown}; "
+                                  f"fields are {sorted(known)}")  # fmt: skip
     try:
-        config = APGConfig(**{**PRESETS["best"], **(QUICK_BASE if quick else {}), **fields})
+        config = APGConfig(**{**PRESETS["best"], **(base or {}), **fields})
     except (TypeError, ValueError) as err:
-        setup.usage_error(NAME, f"--variant {text!r}: {err}")
+        setup.usage_error(script, f"--variant {text!r}: {err}")
     return fields, config
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -101,6 +102,46 @@ def to_host(tree: Any) -> Any:
     if jax.process_count() == 1:
         return jax.device_get(tree)
     return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def map_leading(fn: Callable, in_axes: Sequence[int | None] | None = None) -> Callable:
+    """`jax.vmap(fn, in_axes)` over the leading axis of the arguments (`in_axes`: 0 or None
+    per argument, default all 0), except that a leading axis of length 1 is dropped, `fn`
+    runs once unbatched and its outputs get the axis back: the same values.
+
+    Why: XLA:CPU (jaxlib 0.9.2 and 0.10.2) runs the loops of a vmapped program up to ~12x
+    slower when a batch axis has length 1 (the K = 10 planners' pivot-free `solve` on
+    (1, 16, 60) systems 9x slower than on (16, 60); one DAgger step of the APG agent with
+    the mpc teacher ~12x slower: `experiments/bench_batch_of_one.py`), and a block of one
+    is what each device gets when n agents are spread over n devices.
+    """
+    axes = tuple(in_axes) if in_axes is not None else None
+
+    def mapped(*args: Any) -> Any:
+        batched = [arg for i, arg in enumerate(args) if axes is None or axes[i] == 0]
+        if jax.tree.leaves(batched)[0].shape[0] != 1:
+            return jax.vmap(fn, in_axes=axes if axes is not None else 0)(*args)
+        squeezed = [jax.tree.map(lambda leaf: leaf[0], arg) if axes is None or axes[i] == 0
+                    else arg for i, arg in enumerate(args)]  # fmt: skip
+        return jax.tree.map(lambda leaf: leaf[None], fn(*squeezed))
+
+    return mapped
+
+
+def map_blocks(fn: Callable, mesh: Mesh, in_axes: Sequence[int | None] | None = None) -> Callable:
+    """`map_leading(fn, in_axes)` on each device's block of the leading axis: a `shard_map`
+    over `mesh` (every device maps its own block, with no collective, as XLA partitions a
+    sharded vmap), whose body sees the block's own length, so that a block of one runs
+    unbatched. The batched arguments' leading axis must divide by `mesh.size` (`spread`
+    pads it); the outputs are sharded like them, arguments with axis None replicated.
+    """
+    sharded, replicated = PartitionSpec(AXIS), PartitionSpec()
+    specs = (sharded if in_axes is None
+             else tuple(replicated if axis is None else sharded for axis in in_axes))  # fmt: skip
+    # check_vma off: nothing is communicated, and a loop carry that starts from a constant
+    # (e.g. an identity matrix) would otherwise need a `pcast` to vary over the devices
+    return jax.shard_map(map_leading(fn, in_axes), mesh=mesh, in_specs=specs,
+                         out_specs=sharded, check_vma=False)  # fmt: skip
 
 
 def is_primary() -> bool:

@@ -1,5 +1,6 @@
 """Beyond one device and one process (sc3jax.devices): train_many and segmented training
-shard their seeds over the devices and match one device; a sweep and a training run as 2
+shard their seeds over the devices (a device's block of one seed unbatched) and match one
+device; a sweep and a training run as 2
 processes with jax.distributed (gloo CPU collectives) write the same files as one process
 with the same 2 devices (the training also when resumed as 2 processes); and the
 distributed flags are checked before anything starts."""
@@ -17,6 +18,7 @@ import textwrap
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -53,6 +55,39 @@ def test_pad_spread_and_first_round_trip_on_the_visible_devices():
     back = devices.to_host(devices.first(spread, 5))
     np.testing.assert_array_equal(back["x"], tree["x"])
     assert devices.is_primary() and devices.primary_says(True) and not devices.primary_says(False)
+
+
+def _reduced_shapes(fn, *args) -> list[tuple[int, ...]]:
+    """The operand shapes of every sum in fn's program (batched or not)."""
+    jaxpr = jax.make_jaxpr(fn)(*args)
+    return [v.aval.shape for e in jaxpr.eqns for v in e.invars if e.primitive.name == "reduce_sum"]
+
+
+def _summed(x, scale):
+    return {"total": jnp.sum(x) * scale, "x": x}
+
+
+def test_map_leading_runs_a_batch_of_one_unbatched_and_otherwise_equals_vmap():
+    x, scale = jnp.arange(6.0).reshape(2, 3), jnp.float32(2.0)
+    mapped = devices.map_leading(_summed, in_axes=(0, None))
+    assert _reduced_shapes(mapped, x[:1], scale) == [(3,)]  # no batch axis of length 1
+    assert _reduced_shapes(mapped, x, scale) == [(2, 3)]  # vmapped
+    one = jax.jit(mapped)(x[:1], scale)
+    assert one["total"].shape == (1,) and one["x"].shape == (1, 3)
+    np.testing.assert_array_equal(one["total"], [6.0])
+    for got, want in zip(jax.tree.leaves(jax.jit(mapped)(x, scale)),
+                         jax.tree.leaves(jax.vmap(_summed, in_axes=(0, None))(x, scale)),
+                         strict=True):  # fmt: skip
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_map_blocks_maps_each_devices_block(n):
+    mesh = devices.batch_mesh()
+    x = devices.spread(jnp.arange(3.0 * n).reshape(n, 3), mesh)
+    out = jax.jit(devices.map_blocks(_summed, mesh, in_axes=(0, None)))(x, jnp.float32(2.0))
+    assert out["total"].shape == (devices.padded_size(n, mesh),)
+    np.testing.assert_array_equal(devices.first(out, n)["total"], 2.0 * np.sum(x[:n], axis=1))
 
 
 @pytest.mark.parametrize(
@@ -100,15 +135,20 @@ _SEEDS_SCRIPT = textwrap.dedent("""
     scenario = sc.paper_scenario(B_max=40e3, horizon=20)
     keys = jax.random.split(jax.random.key(3), 3)  # 3 seeds: padded to 4 on 2 devices
     options = core.options_key(core.FAST_COMPILE)
-    program = core.compiled_train(agents.spec_of(config).make_train, config, True, options)
-    placed = devices.spread((keys, core.broadcast_scenarios(scenario, 3)), devices.batch_mesh())
+    mesh = devices.batch_mesh()  # train_many's program: each device maps its block
+    program = core.compiled_train(agents.spec_of(config).make_train, config, True, options,
+                                  (), mesh)
+    placed = devices.spread((keys, core.broadcast_scenarios(scenario, 3)), mesh)
     shards = [s.data.shape[0] for s in jax.tree.leaves(program(*placed))[0].addressable_shards]
     _, metrics = agents.train_many(keys, scenario, config, compiler_options=core.FAST_COMPILE)
+    # 2 seeds: one per device on 2 devices (each runs unbatched), vmapped on one
+    _, pair = agents.train_many(keys[:2], scenario, config, compiler_options=core.FAST_COMPILE)
     plan = trainer.SegmentPlan(checkpoint_every=2, eval_episodes=8, eval_seed=5,
                                tensorboard=False)
     run = trainer.train_in_segments(tempfile.mkdtemp(), keys, scenario, config, plan,
                                     compiler_options=core.FAST_COMPILE)
     print(json.dumps({"shards": shards, "many": np.asarray(metrics["cost"]).tolist(),
+                      "pair": np.asarray(pair["cost"]).tolist(),
                       "segments": run.metrics["cost"].tolist(), "curve": run.curve}))
 """)
 
@@ -121,8 +161,8 @@ def test_seeds_are_sharded_over_two_devices_and_match_one_device():
                               capture_output=True, text=True, check=True)  # fmt: skip
         out[count] = json.loads(done.stdout.strip().splitlines()[-1])
     assert out[1]["shards"] == [3] and out[2]["shards"] == [2, 2]  # 2 devices: 3 seeds + 1 copy
-    for name in ("many", "segments"):  # per-device batches of 2 vs 4: float32 rounding only
-        assert np.shape(out[2][name]) == (3, 5)
+    for name in ("many", "segments", "pair"):  # per-device batches: float32 rounding only
+        assert np.shape(out[2][name]) == (2 if name == "pair" else 3, 5)
         np.testing.assert_allclose(out[2][name], out[1][name], rtol=1e-5, err_msg=name)
     for one, two in zip(out[1]["curve"], out[2]["curve"], strict=True):
         assert one["records"] == two["records"]

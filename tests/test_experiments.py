@@ -39,7 +39,7 @@ MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGUR
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
            "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
            "transfer", "profile_floor", "bench_evaluate", "best_learned",
-           "apg_ablation")  # fmt: skip
+           "apg_ablation", "bench_batch_of_one")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -402,6 +402,19 @@ def test_benchmarks_run(capsys):
     assert "µs/cycle" in out and "equal: cost" in out and "seed 0: eval cost" in out
 
 
+@pytest.mark.slow  # four APG programs (the suite's one device: one key per case)
+def test_bench_batch_of_one_times_both_programs_and_they_agree(tmp_path):
+    payload = importlib.import_module("experiments.bench_batch_of_one").main(
+        ["--system", "paper", "--b-max", "50", "--out", str(tmp_path), "--variant",
+         '{"total_steps": 256, "num_envs": 8, "window": 4, "hidden": 8}']
+    )  # fmt: skip
+    for case in ("one_per_device", "one_on_one_device"):
+        result = payload["results"][case]
+        assert result["vmap_s"] > 0 and result["blocks_s"] > 0
+        assert result["max_relative_gap"] < 1e-5  # the same training, batched otherwise
+    assert json.loads((tmp_path / "bench_batch_of_one.json").read_text())["devices"] >= 1
+
+
 @pytest.mark.slow  # two interpreters, each compiling an evaluation
 def test_bench_evaluate_runs_on_one_device_and_on_two(tmp_path):
     payload = importlib.import_module("experiments.bench_evaluate").main(
@@ -520,7 +533,9 @@ def test_cached_references_are_read_back_and_a_tampered_file_recomputed(tmp_path
      ("apg_ablation", ["--b-max", "0"], "--b-max"),
      ("apg_ablation", ["--b-max", "1e40"], "--b-max"),  # not a float32
      ("apg_ablation", ["--references", "prescient"], "--references"),
-     ("apg_ablation", ["--episodes", "1"], "--episodes")],
+     ("apg_ablation", ["--episodes", "1"], "--episodes"),
+     ("bench_batch_of_one", ["--b-max", "-5"], "--b-max"),
+     ("bench_batch_of_one", ["--variant", '{"hiden": 8}'], """--variant '{"hiden": 8}'""")],
 )  # fmt: skip
 def test_scripts_refuse_bad_flags(capsys, script, argv, flag):
     """Bad sizes exit with status 2 and one line naming the flag, before any training."""

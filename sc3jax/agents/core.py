@@ -18,7 +18,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
+from sc3jax import devices
 from sc3jax.loop.scenario import Scenario
 
 Array = jax.Array
@@ -176,13 +178,17 @@ def compiled_train(
     batched: bool,
     options: tuple[tuple[str, Any], ...],
     traced: tuple[str, ...] = (),
+    mesh: Mesh | None = None,
 ) -> Callable:
-    """`jax.jit` of `make_train(config)` (vmapped when `batched`), cached per arguments:
-    one compilation per config, batching and compiler options (and input shapes).
+    """`jax.jit` of `make_train(config)` (mapped over a leading axis when `batched`),
+    cached per arguments: one compilation per config, batching, mesh and compiler options
+    (and input shapes).
 
     With `traced` field names, the function takes a third argument, a dict of those
     fields' values (traced leaves: one program for every value, rejax-style), which
-    replace the config's before `make_train` builds the trainer.
+    replace the config's before `make_train` builds the trainer. Batched, with `mesh`
+    each device maps its own block of agents (`devices.map_blocks`; the inputs placed by
+    `devices.spread`), without it the inputs' placement decides (`devices.map_leading`).
     """
     if traced:
 
@@ -190,7 +196,18 @@ def compiled_train(
             return make_train(dataclasses.replace(config, **values))(key, scenario)
     else:
         fn = make_train(config)
-    return jax.jit(jax.vmap(fn) if batched else fn, compiler_options=dict(options) or None)
+    return jax.jit(_mapped(fn, batched, mesh), compiler_options=dict(options) or None)
+
+
+def _mapped(
+    fn: Callable, batched: bool, mesh: Mesh | None, in_axes: tuple[int | None, ...] | None = None
+) -> Callable:
+    """`fn` itself, or mapped over the leading axis: per device block on `mesh`."""
+    if not batched:
+        return fn
+    if mesh is None:
+        return devices.map_leading(fn, in_axes)
+    return devices.map_blocks(fn, mesh, in_axes)
 
 
 Step = Callable[[Any, Scenario], tuple[Any, dict[str, Array]]]
@@ -228,11 +245,13 @@ def compiled_segment(
     length: int,
     batched: bool,
     options: tuple[tuple[str, Any], ...],
+    mesh: Mesh | None = None,
 ) -> Callable:
     """Jitted ``segment(state, scenario, active) -> (state, metrics)``: `length` records,
     of which the first `active` (a traced int, so every segment of a run shares one
-    program) run and the rest pass the state through with zero metrics; vmapped over
-    state and scenario when `batched` (`active` shared). Cached like `compiled_train`."""
+    program) run and the rest pass the state through with zero metrics; mapped over
+    state and scenario when `batched` (`active` shared; per device block on `mesh`).
+    Cached like `compiled_train`."""
     step = make_step(config)
 
     def segment(state: Any, scenario: Scenario, active: Array) -> tuple[Any, dict]:
@@ -247,7 +266,7 @@ def compiled_segment(
                                            length=length)  # fmt: skip
         return state, metrics
 
-    fn = jax.vmap(segment, in_axes=(0, 0, None)) if batched else segment
+    fn = _mapped(segment, batched, mesh, in_axes=(0, 0, None))
     return jax.jit(fn, compiler_options=dict(options) or None)
 
 

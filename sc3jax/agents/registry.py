@@ -162,7 +162,7 @@ def train_many(
     compiler_options: dict | None = None,
     hyperparameters: Mapping[str, Any] | None = None,
 ) -> tuple[Any, dict[str, Array]]:
-    """Train len(keys) agents in one program: `jax.vmap` of `train` over the leading axis.
+    """Train len(keys) agents in one program: `train` mapped over the leading axis.
 
     Args:
       keys: (n,) keys.
@@ -179,22 +179,25 @@ def train_many(
 
     Called eagerly, the leading axis is sharded over every visible device
     (`sc3jax.devices`; padded to a multiple of the device count with copies of the last
-    agent, which are dropped); inside a caller's jit, the caller places it.
+    agent, which are dropped), and each device maps its own block of agents
+    (`devices.map_blocks`: a block of one runs unbatched, as `train` does); inside a
+    caller's jit, the caller places it (`devices.map_leading`).
     """
     n = keys.shape[0]
     scenarios = broadcast_scenarios(scenarios, n)
     spec = spec_of(config)
     values = _checked_hyperparameters(spec, config, hyperparameters or {}, n)
     base = dataclasses.replace(config, **{name: _field_default(config, name) for name in values})
-    cache_key = (spec.make_train, base, True, options_key(compiler_options))
-    # the same lru_cache entry as `train`'s callers use when nothing is traced
-    fn = compiled_train(*cache_key, tuple(sorted(values))) if values else compiled_train(*cache_key)
     dtype = scenarios.P1.dtype
     inputs = (keys, scenarios, {k: jnp.asarray(v, dtype) for k, v in values.items()})
     inputs = inputs if values else inputs[:2]
-    if isinstance(keys, jax.core.Tracer):  # inside the caller's jit, which places the inputs
+    traced = isinstance(keys, jax.core.Tracer)  # inside the caller's jit, which places them
+    mesh = None if traced else devices.batch_mesh()
+    options = options_key(compiler_options)
+    fn = compiled_train(spec.make_train, base, True, options, tuple(sorted(values)), mesh)
+    if traced:
         return fn(*inputs)
-    return devices.first(fn(*devices.spread(inputs, devices.batch_mesh())), n)
+    return devices.first(fn(*devices.spread(inputs, mesh)), n)
 
 
 def _field_default(config: Any, name: str) -> Any:

@@ -149,13 +149,13 @@ def train_in_segments(
     mesh = devices.batch_mesh()
     scenarios = devices.spread(broadcast_scenarios(scenario, seeds), mesh)
     segment = compiled_segment(spec.make_step, config, length, True,
-                               options_key(compiler_options))  # fmt: skip
+                               options_key(compiler_options), mesh)  # fmt: skip
     primary = devices.is_primary()
     manager = _manager(run_dir, plan) if primary else None
     start = devices.primary_json(manager.latest_step() if primary and resume else None)
     # a fresh run starts where `train` does; a resumed one restores into a template
     first = spec.first_state if start is None else spec.init_state
-    init = jax.jit(jax.vmap(lambda k, s: first(k, s, config)),
+    init = jax.jit(devices.map_blocks(lambda k, s: first(k, s, config), mesh),
                    compiler_options=compiler_options or None)  # fmt: skip
     state = init(devices.spread(keys, mesh), scenarios)
     history: dict[str, Any] = {"records": 0, "metrics": {}, "curve": [], "best": None}
