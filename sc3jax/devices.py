@@ -109,11 +109,11 @@ def map_leading(fn: Callable, in_axes: Sequence[int | None] | None = None) -> Ca
     per argument, default all 0), except that a leading axis of length 1 is dropped, `fn`
     runs once unbatched and its outputs get the axis back: the same values.
 
-    Why: XLA:CPU (jaxlib 0.9.2 and 0.10.2) runs the loops of a vmapped program up to ~12x
-    slower when a batch axis has length 1 (the K = 10 planners' pivot-free `solve` on
-    (1, 16, 60) systems 9x slower than on (16, 60); one DAgger step of the APG agent with
-    the mpc teacher ~12x slower: `experiments/bench_batch_of_one.py`), and a block of one
-    is what each device gets when n agents are spread over n devices.
+    Why: XLA:CPU (jaxlib 0.10.2) runs the loops of a vmapped program up to 13x slower
+    when a batch axis has length 1 (the K = 10 planners' pivot-free `solve` on
+    (1, 16, 60) systems 9x slower than on (16, 60); a short APG run with an mpc-teacher
+    DAgger step 13x: `experiments/bench_batch_of_one.py`), and a block of one is what
+    each device gets when n agents are spread over n devices.
     """
     axes = tuple(in_axes) if in_axes is not None else None
 
