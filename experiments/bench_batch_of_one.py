@@ -17,8 +17,8 @@ step with the mpc teacher and a small budget) at `--b-max` kHz on `--system`:
 
 Each program is compiled first and timed on its second call. Printed and written
 (bench_batch_of_one.json in DIR, default runs/bench_batch_of_one): the seconds, their
-ratio, and the largest relative difference of the recorded expected costs (float32
-rounding only: the same computation batched differently).
+ratio, and the largest relative difference of the recorded expected costs (the same
+computation batched differently: float32 rounding, which a long training amplifies).
 """
 
 from __future__ import annotations

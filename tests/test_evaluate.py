@@ -179,10 +179,8 @@ def test_labels_do_not_recompile(scenario):
 
 @pytest.mark.slow  # compiles mpc's stacked evaluation
 def test_a_stack_of_one_scenario_evaluates_like_the_scenario():
-    """`evaluate_stacked` of a one-scenario stack (which crashed jax 0.10.2's XLA:CPU with
-    mpc: it now runs two copies) agrees with `evaluate` on the same draws, within the
-    latter's 95% CI: the vmapped planner's float32 rounding differs, and its decisions
-    (accepted descent steps) with it, so the two are not bit-identical."""
+    """`evaluate_stacked` of a one-scenario stack (vmapped, it crashed jax 0.10.2's XLA:CPU
+    with mpc) runs unbatched, so its episodes are `evaluate`'s to float rounding."""
     from sc3jax.evaluation import evaluate_stacked
     from sc3jax.loop.scenario import stack
 
@@ -190,5 +188,5 @@ def test_a_stack_of_one_scenario_evaluates_like_the_scenario():
     key = jax.random.PRNGKey(0)
     summary = jax.device_get(evaluate_stacked(stack([s]), "mpc", key, 16))
     single = evaluate(s, "mpc", key, 16)
-    assert summary["cost"].shape == (1,) and np.isfinite(summary["cost"][0])
-    assert abs(summary["cost"][0] - single.cost_mean) < single.cost_ci95
+    assert summary["cost"].shape == (1,) and summary["episode_cost"].shape == (1, 16)
+    np.testing.assert_allclose(summary["episode_cost"][0], single.episode_cost, rtol=1e-6)

@@ -195,8 +195,9 @@ def _evaluate_jit(scenario: Scenario, bound: BoundScheme, key: Array, episodes: 
     `with_starts`, (summary with costs, {start: summary with costs}) of one scenario; when
     `stacked`, the latter on every scenario of a leading axis (same draws at each); with
     `spread` (unstacked), the episodes split over this process's devices."""
-    if stacked:
-        return jax.vmap(_summary, in_axes=(0, None, None, None))(scenario, bound, key, episodes)
+    if stacked:  # a stack of one runs unbatched (`devices.map_leading`; see `MIN_STACK`)
+        per_scenario = devices.map_leading(_summary, in_axes=(0, None, None, None))
+        return per_scenario(scenario, bound, key, episodes)
     if with_starts:
         return _summary(scenario, bound, key, episodes, spread=spread)
     return _summary_and_costs(scenario, bound, key, episodes, spread=spread)
@@ -353,9 +354,10 @@ def evaluate_timed(
     return result, compiled_at - start, done - compiled_at
 
 
-#: Fewest scenarios a stacked evaluation runs at once (per device): jax 0.10.2's XLA:CPU
-#: crashes (SIGSEGV) running a planner over a stack of one scenario (mpc, 16 episodes;
-#: fine on jax 0.9.2, and with two), so a single one is evaluated as two copies.
+#: Fewest scenarios a sweep's chunk puts on each device: jax 0.10.2's XLA:CPU crashed
+#: (SIGSEGV) running a planner vmapped over a stack of one scenario (mpc, 16 episodes;
+#: fine on jax 0.9.2, and with two), and a batch axis of length 1 is slow there anyway
+#: (`devices.map_leading`). `evaluate_stacked` runs a stack of one unbatched instead.
 MIN_STACK = 2
 
 
@@ -374,12 +376,7 @@ def evaluate_stacked(
     keys in the same program, so a sweep need not evaluate them again.
     """
     check_episodes(episodes, scenarios)
-    single = scenarios.Phi.shape[0] == 1
-    if single:  # two copies, one kept: see `MIN_STACK`
-        scenarios = jax.tree.map(lambda a: jnp.concatenate([a] * MIN_STACK), scenarios)
     summary, starts = _evaluate_jit(scenarios, _unlabelled(bind(scheme)), key, episodes, True)
-    if single:
-        summary, starts = jax.tree.map(lambda a: a[:1], (summary, starts))
     return (summary, starts) if with_starts else summary
 
 
