@@ -6,7 +6,7 @@ import chex
 import jax
 import numpy as np
 
-from sc3jax import agents
+from sc3jax import agents, devices
 from sc3jax.agents import core
 from sc3jax.evaluation import evaluate
 from sc3jax.loop import wrappers
@@ -63,7 +63,7 @@ def check_traced_hyperparameters_equal_single_runs(scenario, config, values):
     defaults = {f.name: f.default for f in dataclasses.fields(config) if f.name in values}
     base = dataclasses.replace(config, **defaults)
     program = core.compiled_train(spec.make_train, base, True, core.options_key(fast),
-                                  tuple(sorted(values)))  # fmt: skip
+                                  tuple(sorted(values)), devices.batch_mesh())  # fmt: skip
     assert program._cache_size() == 1
     agents.train_many(keys, scenario, config, fast, {k: v[::-1] for k, v in values.items()})
     assert program._cache_size() == 1  # other values, the same program

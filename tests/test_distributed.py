@@ -252,11 +252,12 @@ def test_train_as_two_processes_and_resumed_so_equals_one_process(tmp_path: Path
     expected = (tmp_path / "one" / "metrics.csv").read_text()
     assert (two / "metrics.csv").read_text() == expected
     assert _evaluation(two) == _evaluation(tmp_path / "one")
+    preset = sc3jax.agents.get_agent("apg").default_preset  # the default agent, written out
     assert json.loads((two / "run.json").read_text())["argv"][-4:] == [
         "--algo",
         "apg",
         "--preset",
-        "default",
+        preset,
     ]  # no process flags: resumable in any layout
     assert sorted(p.name for p in (two / "checkpoints").iterdir()) == ["16", "32"]
     # lose the last segment and the results, then resume as 2 processes from segment 1

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sc3jax import agents
+from sc3jax import agents, devices
 from sc3jax.agents import core, networks, ppo
 from sc3jax.agents.distributions import gaussian_entropy, gaussian_log_prob
 from sc3jax.agents.normalization import RunningStats
@@ -328,7 +328,9 @@ def test_train_and_train_many_compile_once_per_config(small_scenario, tiny_train
                                               agents.FAST_COMPILE)),
     ):  # fmt: skip
         run(jax.random.key(0), small_scenario)  # compiled here or by an earlier test
-        fn = core.compiled_train(agents.spec_of(TINY).make_train, TINY, batched, opts)
+        # the cache entries `train` and `train_many` (blocks per device on the mesh) use
+        given = ((), devices.batch_mesh()) if batched else ()
+        fn = core.compiled_train(agents.spec_of(TINY).make_train, TINY, batched, opts, *given)
         executables = fn._cache_size()
         assert executables >= 1
         info = core.compiled_train.cache_info()
@@ -421,7 +423,8 @@ def test_hyperparameter_grid_compiles_once_and_equals_single_runs(small_scenario
     states, m = agents.train_many(keys, small_scenario, TINY, agents.FAST_COMPILE, grid)
     opts = core.options_key(agents.FAST_COMPILE)
     base = dataclasses.replace(TINY, learning_rate=ppo.PPOConfig.learning_rate)
-    fn = core.compiled_train(ppo.make_train, base, True, opts, ("learning_rate",))
+    fn = core.compiled_train(ppo.make_train, base, True, opts, ("learning_rate",),
+                             devices.batch_mesh())  # fmt: skip
     assert fn._cache_size() == 1
     agents.train_many(keys, small_scenario, TINY, agents.FAST_COMPILE,
                       {"learning_rate": rates * 2})  # fmt: skip
