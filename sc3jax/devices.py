@@ -123,7 +123,7 @@ def map_leading(fn: Callable, in_axes: Sequence[int | None] | None = None) -> Ca
             return jax.vmap(fn, in_axes=axes if axes is not None else 0)(*args)
         squeezed = [jax.tree.map(lambda leaf: leaf[0], arg) if axes is None or axes[i] == 0
                     else arg for i, arg in enumerate(args)]  # fmt: skip
-        return jax.tree.map(lambda leaf: leaf[None], fn(*squeezed))
+        return jax.tree.map(lambda leaf: jnp.asarray(leaf)[None], fn(*squeezed))
 
     return mapped
 

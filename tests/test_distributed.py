@@ -64,7 +64,7 @@ def _reduced_shapes(fn, *args) -> list[tuple[int, ...]]:
 
 
 def _summed(x, scale):
-    return {"total": jnp.sum(x) * scale, "x": x}
+    return {"total": jnp.sum(x) * scale, "x": x, "constant": 1.0}  # a Python float too
 
 
 def test_map_leading_runs_a_batch_of_one_unbatched_and_otherwise_equals_vmap():
@@ -73,7 +73,7 @@ def test_map_leading_runs_a_batch_of_one_unbatched_and_otherwise_equals_vmap():
     assert _reduced_shapes(mapped, x[:1], scale) == [(3,)]  # no batch axis of length 1
     assert _reduced_shapes(mapped, x, scale) == [(2, 3)]  # vmapped
     one = jax.jit(mapped)(x[:1], scale)
-    assert one["total"].shape == (1,) and one["x"].shape == (1, 3)
+    assert one["total"].shape == (1,) and one["x"].shape == (1, 3) and one["constant"] == 1.0
     np.testing.assert_array_equal(one["total"], [6.0])
     for got, want in zip(jax.tree.leaves(jax.jit(mapped)(x, scale)),
                          jax.tree.leaves(jax.vmap(_summed, in_axes=(0, None))(x, scale)),
