@@ -4,7 +4,7 @@ An agent module builds one `AgentSpec` and registers it. Everything else is
 generic over the spec, chosen by the config's type:
 
     state, metrics = train(key, scenario, config)           # jitted, cached per config
-    states, metrics = train_many(keys, scenarios, config)   # vmap over a leading axis
+    states, metrics = train_many(keys, scenarios, config)   # over a leading axis (sharded)
     actor = make_actor(state, config)                       # obs -> action
     bound = as_scheme(state, config)                        # a `BoundScheme` for evaluation
 """
