@@ -403,7 +403,10 @@ def test_benchmarks_run(capsys):
 
 
 @pytest.mark.slow  # four APG programs (the suite's one device: one key per case)
-def test_bench_batch_of_one_times_both_programs_and_they_agree(tmp_path):
+def test_bench_batch_of_one_times_both_programs_and_they_agree(tmp_path, monkeypatch):
+    # its main asks for 2 devices in XLA_FLAGS: restored after this test, so that later
+    # subprocesses (bench_evaluate's one-device worker) do not inherit the count
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
     payload = importlib.import_module("experiments.bench_batch_of_one").main(
         ["--system", "paper", "--b-max", "50", "--out", str(tmp_path), "--variant",
          '{"total_steps": 256, "num_envs": 8, "window": 4, "hidden": 8}']
