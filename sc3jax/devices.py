@@ -115,14 +115,14 @@ def map_leading(fn: Callable, in_axes: Sequence[int | None] | None = None) -> Ca
     DAgger step 13x: `experiments/bench_batch_of_one.py`), and a block of one is what
     each device gets when n agents are spread over n devices.
     """
-    axes = tuple(in_axes) if in_axes is not None else None
 
     def mapped(*args: Any) -> Any:
-        batched = [arg for i, arg in enumerate(args) if axes is None or axes[i] == 0]
+        axes = tuple(in_axes) if in_axes is not None else (0,) * len(args)
+        batched = [arg for arg, axis in zip(args, axes, strict=True) if axis == 0]
         if jax.tree.leaves(batched)[0].shape[0] != 1:
-            return jax.vmap(fn, in_axes=axes if axes is not None else 0)(*args)
-        squeezed = [jax.tree.map(lambda leaf: leaf[0], arg) if axes is None or axes[i] == 0
-                    else arg for i, arg in enumerate(args)]  # fmt: skip
+            return jax.vmap(fn, in_axes=axes)(*args)
+        squeezed = [jax.tree.map(lambda leaf: leaf[0], arg) if axis == 0 else arg
+                    for arg, axis in zip(args, axes, strict=True)]  # fmt: skip
         return jax.tree.map(lambda leaf: jnp.asarray(leaf)[None], fn(*squeezed))
 
     return mapped
