@@ -144,6 +144,14 @@ def map_blocks(fn: Callable, mesh: Mesh, in_axes: Sequence[int | None] | None = 
                          out_specs=sharded, check_vma=False)  # fmt: skip
 
 
+def map_stack(
+    fn: Callable, in_axes: Sequence[int | None] | None = None, mesh: Mesh | None = None
+) -> Callable:
+    """`fn` mapped over the leading axis of a stack: on `mesh`, each device its own block
+    (`map_blocks`); without one, `map_leading`, and the inputs' placement decides."""
+    return map_leading(fn, in_axes) if mesh is None else map_blocks(fn, mesh, in_axes)
+
+
 def is_primary() -> bool:
     """Whether this process writes the files (process 0; always true in one process)."""
     return jax.process_index() == 0

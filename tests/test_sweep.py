@@ -89,16 +89,24 @@ def test_a_corrupted_chunk_is_recomputed_with_a_warning(tmp_path):
     assert json.loads(chunk.read_text()) == saved
 
 
-@pytest.mark.slow  # two fresh interpreters, each compiling the sweep
+@pytest.mark.slow  # two fresh interpreters, each compiling the sweep and training
 def test_four_fake_devices_equal_one(tmp_path):
+    """4 points over 4 devices: each device evaluates, trains and evaluates its agent on a
+    block of one point (unbatched, `devices.map_blocks`); the rows are one device's.
+    greedy is left out: its search's discrete choices flip under float rounding, so its
+    costs move by up to 1e-3 between batchings, on one device too."""
     script = textwrap.dedent(f"""
         import json, sys, sc3jax
         sc3jax.configure_cpu(devices=int(sys.argv[1]))
         import jax
-        from sc3jax.evaluation.sweep import Grid, run_sweep
+        from sc3jax import agents
+        from sc3jax.evaluation.sweep import Grid, drl_runner, run_sweep
         grid = Grid(axes={{"B_max": (40e3, 60e3), "sigma_w2": (0.1, 0.5)}})
-        rows = run_sweep(grid, ["equal"], {str(tmp_path)!r} + "/d" + str(jax.device_count()),
-                         episodes={EPISODES}, chunk_size=4, progress=False)
+        config = agents.APGConfig(total_steps=2 * 64, num_envs=8, window=8, hidden=16)
+        runner = drl_runner(config, seeds=1, episodes={EPISODES}, train_seed=2)
+        rows = run_sweep(grid, ["equal", "sensing", "drl"],
+                         {str(tmp_path)!r} + "/d" + str(jax.device_count()),
+                         episodes={EPISODES}, chunk_size=4, progress=False, drl=runner)
         print(json.dumps([jax.device_count(), rows]))
     """)
     out = {}
@@ -109,13 +117,17 @@ def test_four_fake_devices_equal_one(tmp_path):
         count, rows = json.loads(res.stdout.strip().splitlines()[-1])
         assert count == n
         out[n] = rows
+    assert {r["scheme"] for r in out[4]} == {"equal", "sensing", "drl", "drl_seed0"}
+    apart = {}
     for a, b in zip(out[1], out[4], strict=True):
         assert a.keys() == b.keys()
         for k in a:
             if isinstance(a[k], float):
-                np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=k)
+                apart[a["scheme"], k] = abs(a[k] - b[k]) / max(abs(a[k]), 1e-12)
             else:
                 assert a[k] == b[k]
+    worst = sorted(apart.items(), key=lambda item: -item[1])[:5]
+    assert worst[0][1] < 1e-5, worst
 
 
 def test_sweep_cli_with_toml_grid(tmp_path):

@@ -203,11 +203,7 @@ def _mapped(
     fn: Callable, batched: bool, mesh: Mesh | None, in_axes: tuple[int | None, ...] | None = None
 ) -> Callable:
     """`fn` itself, or mapped over the leading axis: per device block on `mesh`."""
-    if not batched:
-        return fn
-    if mesh is None:
-        return devices.map_leading(fn, in_axes)
-    return devices.map_blocks(fn, mesh, in_axes)
+    return devices.map_stack(fn, in_axes, mesh) if batched else fn
 
 
 Step = Callable[[Any, Scenario], tuple[Any, dict[str, Array]]]

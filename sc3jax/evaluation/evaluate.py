@@ -30,6 +30,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
 from sc3jax import devices
 from sc3jax.loop.env import EnvState
@@ -188,16 +189,21 @@ def _unlabelled(bound: BoundScheme) -> BoundScheme:
     return bound.replace(name="")
 
 
-@functools.partial(jax.jit, static_argnames=("episodes", "stacked", "with_starts", "spread"))
+@functools.partial(
+    jax.jit, static_argnames=("episodes", "stacked", "with_starts", "spread", "mesh")
+)
 def _evaluate_jit(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
-                  stacked: bool, with_starts: bool = False, spread: bool = False):  # fmt: skip
+                  stacked: bool, with_starts: bool = False, spread: bool = False,
+                  mesh: Mesh | None = None):  # fmt: skip
     """The one compiled evaluation: (summary, per-episode costs) of one scenario; with
     `with_starts`, (summary with costs, {start: summary with costs}) of one scenario; when
-    `stacked`, the latter on every scenario of a leading axis (same draws at each); with
-    `spread` (unstacked), the episodes split over this process's devices."""
-    if stacked:  # a stack of one runs unbatched (`devices.map_leading`; see `MIN_STACK`)
-        per_scenario = devices.map_leading(_summary, in_axes=(0, None, None, None))
-        return per_scenario(scenario, bound, key, episodes)
+    `stacked`, the latter on every scenario of a leading axis (same draws at each; on
+    `mesh`, each device its own block); with `spread` (unstacked), the episodes split over
+    this process's devices."""
+    if stacked:  # a stack, or a device's block, of one runs unbatched (`devices.map_leading`)
+        per_scenario = devices.map_stack(functools.partial(_summary, episodes=episodes),
+                                         in_axes=(0, None, None), mesh=mesh)  # fmt: skip
+        return per_scenario(scenario, bound, key)
     if with_starts:
         return _summary(scenario, bound, key, episodes, spread=spread)
     return _summary_and_costs(scenario, bound, key, episodes, spread=spread)
@@ -354,29 +360,27 @@ def evaluate_timed(
     return result, compiled_at - start, done - compiled_at
 
 
-#: Fewest scenarios a sweep's chunk puts on each device: jax 0.10.2's XLA:CPU crashed
-#: (SIGSEGV) running a planner vmapped over a stack of one scenario (mpc, 16 episodes;
-#: fine on jax 0.9.2, and with two), and a batch axis of length 1 is slow there anyway
-#: (`devices.map_leading`). `evaluate_stacked` runs a stack of one unbatched instead.
-MIN_STACK = 2
-
-
 def evaluate_stacked(
     scenarios: Scenario,
     scheme: str | Scheme | BoundScheme,
     key: Array,
     episodes: int,
     with_starts: bool = False,
+    mesh: Mesh | None = None,
 ) -> dict[str, Array] | tuple[dict[str, Array], dict[str, dict[str, Array]]]:
     """Summaries (model §7) of one scheme on every scenario of a stack (leading axis),
     each on the same draws; the same compiled evaluation as `evaluate`, vmapped.
 
     With `with_starts`, returns (summaries, {start name: summaries}): for a non-causal bound,
     the summaries of the schemes it started from (`episode_metrics`), evaluated on the same
-    keys in the same program, so a sweep need not evaluate them again.
+    keys in the same program, so a sweep need not evaluate them again. With `mesh` (the
+    stack's leading axis a multiple of its size, e.g. placed by `devices.shard_leading`),
+    each device evaluates its own block, and a block of one scenario runs unbatched: XLA:CPU
+    (jax 0.10.2) runs a vmap over one scenario far slower, and crashed (SIGSEGV) on mpc's.
     """
     check_episodes(episodes, scenarios)
-    summary, starts = _evaluate_jit(scenarios, _unlabelled(bind(scheme)), key, episodes, True)
+    summary, starts = _evaluate_jit(scenarios, _unlabelled(bind(scheme)), key, episodes, True,
+                                    mesh=mesh)  # fmt: skip
     return (summary, starts) if with_starts else summary
 
 

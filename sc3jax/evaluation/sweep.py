@@ -29,7 +29,6 @@ import numpy as np
 
 from sc3jax import agents, devices
 from sc3jax.evaluation.evaluate import (
-    MIN_STACK,
     check_episodes,
     episode_metrics,
     evaluate_stacked,
@@ -221,9 +220,7 @@ def run_sweep(
     chunk_dir = out_dir / "chunks"
     chunk_dir.mkdir(parents=True, exist_ok=True)
     mesh = devices.batch_mesh()
-    # divides over the devices, at least MIN_STACK points on each (jax 0.10's XLA:CPU
-    # crash on a stack of one, `evaluate.MIN_STACK`)
-    chunk_size = devices.padded_size(max(chunk_size, MIN_STACK * mesh.size), mesh)
+    chunk_size = devices.padded_size(chunk_size, mesh)  # divides over the devices
     payload = {"grid": grid.to_dict(), "schemes": list(schemes), "seed": seed,
                "episodes": episodes, "chunk_size": chunk_size,
                "drl": getattr(drl, "settings", None)}  # fmt: skip
@@ -260,7 +257,7 @@ def run_sweep(
             costs.update(drl_costs)
         for name in [n for n in schemes if n not in learned and _is_bound(n) and n not in bounds]:
             summary, starts = devices.to_host(
-                evaluate_stacked(stacked, name, key, episodes, with_starts=True)
+                evaluate_stacked(stacked, name, key, episodes, with_starts=True, mesh=mesh)
             )
             for scheme, scheme_summary in {name: summary, **starts}.items():
                 chunk_rows += _rows(chunk_points, scheme, scheme_summary, seeds=1)
@@ -268,7 +265,7 @@ def run_sweep(
         for name in schemes:
             if name in learned or name in costs:
                 continue  # trained by drl, or a bound or a bound's start (its own episodes)
-            summary = devices.to_host(evaluate_stacked(stacked, name, key, episodes))
+            summary = devices.to_host(evaluate_stacked(stacked, name, key, episodes, mesh=mesh))
             chunk_rows += _rows(chunk_points, name, summary, seeds=1)
             costs[name] = summary["episode_cost"]
         chunk_rows = in_scheme_order(chunk_rows, schemes)
@@ -383,52 +380,56 @@ def _csv_row(row: dict) -> dict:
     return out
 
 
-def _pool_seeds(metrics: dict[str, Array], points: int, seeds: int) -> dict[str, Array]:
-    """Per-episode metrics of (points·seeds, E) agents → (points, E) averaged over seeds on the
-    same draws; an episode is finite only if it is for every seed."""
-    shaped = jax.tree.map(lambda a: a.reshape(points, seeds, *a.shape[1:]), metrics)
-    pooled = {k: jnp.mean(v.astype(jnp.float32), axis=1) for k, v in shaped.items()}
-    pooled["finite"] = jnp.all(shaped["finite"], axis=1)
+def _pool_seeds(metrics: dict[str, Array]) -> dict[str, Array]:
+    """Per-episode metrics of (seeds, E) agents at one point → (E,) averaged over the seeds
+    on the same draws; an episode is finite only if it is for every seed."""
+    pooled = {k: jnp.mean(v.astype(jnp.float32), axis=0) for k, v in metrics.items()}
+    pooled["finite"] = jnp.all(metrics["finite"], axis=0)
     return pooled
 
 
-@functools.partial(jax.jit, static_argnames=("learners", "episodes", "points", "seeds", "bounds"))
-def _train_and_evaluate(keys, scenarios, eval_key, hyperparameters, learners, episodes, points,
-                        seeds, bounds=()):  # fmt: skip
-    """Train every (name, config) of `learners` on the chunk (one program), evaluate each
-    agent, and the `bounds` with every trained agent among their starts."""
-    per_seed, pooled, by_point = {}, {}, {}
+@functools.partial(jax.jit, static_argnames=("learners", "episodes", "bounds", "mesh"))
+def _train_and_evaluate(keys, scenarios, eval_key, hyperparameters, learners, episodes,
+                        bounds=(), mesh=None):  # fmt: skip
+    """`_point_results` at every point of the chunk (keys and hyperparameters (points,
+    seeds), scenarios (points,)), in one program; on `mesh` each device takes its own block
+    of points, and a block of one point runs unbatched (`devices.map_blocks`)."""
+
+    def point(point_keys, scenario, key, point_hyperparameters):
+        return _point_results(point_keys, scenario, key, point_hyperparameters, learners,
+                              episodes, bounds)  # fmt: skip
+
+    return devices.map_stack(point, in_axes=(0, 0, None, 0), mesh=mesh)(
+        keys, scenarios, eval_key, hyperparameters
+    )
+
+
+def _point_results(keys, scenario, eval_key, hyperparameters, learners, episodes, bounds):
+    """At one point: train the (seeds,) agents of every (name, config) of `learners`,
+    evaluate each (per-seed summaries, and the seed-pooled summary with per-episode costs),
+    and the `bounds` with every trained agent among their starts."""
+    per_seed, pooled, trained = {}, {}, []
     for name, config in learners:
-        states, _ = agents.train_many(keys, scenarios, config,
+        states, _ = agents.train_many(keys, scenario, config,
                                       hyperparameters=hyperparameters[name])  # fmt: skip
 
-        def metrics_of(state, scn, config=config):
-            return episode_metrics(scn, agents.agent_scheme(state, config), eval_key, episodes)
+        def metrics_of(state, config=config):
+            return episode_metrics(scenario, agents.agent_scheme(state, config), eval_key,
+                                   episodes)  # fmt: skip
 
-        metrics = jax.vmap(metrics_of)(states, scenarios)
+        metrics = devices.map_leading(metrics_of)(states)
         per_seed[name] = jax.vmap(summarize)(metrics)
-        by_episode = _pool_seeds(metrics, points, seeds)
-        pooled[name] = jax.vmap(summarize)(by_episode)
-        pooled[name]["episode_cost"] = masked_episode_cost(by_episode)
-        by_point[name] = jax.tree.map(lambda a: a.reshape(points, seeds, *a.shape[1:]), states)
-    point_scenarios = jax.tree.map(lambda a: a[::seeds], scenarios)
-
-    def bound_summary(bound_name, point_states, scn):
-        trained = tuple(
-            agents.as_scheme(jax.tree.map(lambda a, i=i: a[i], point_states[name]), config,
-                             f"{name}_seed{i}")
-            for name, config in learners for i in range(seeds)
-        )  # fmt: skip
-        bound = bind(bound_name).replace(params=trained)
-        metrics, starts = episode_metrics(scn, bound, eval_key, episodes, with_starts=True)
-        agent_names = {agent.name for agent in trained}  # the agents have their own rows
+        by_episode = _pool_seeds(metrics)
+        pooled[name] = {**summarize(by_episode), "episode_cost": masked_episode_cost(by_episode)}
+        trained += [agents.as_scheme(jax.tree.map(lambda a, i=i: a[i], states), config,
+                                     f"{name}_seed{i}") for i in range(keys.shape[0])]  # fmt: skip
+    agent_names = {agent.name for agent in trained}  # the agents have their own rows
+    bound_summaries = {}
+    for bound_name in bounds:
+        bound = bind(bound_name).replace(params=tuple(trained))
+        metrics, starts = episode_metrics(scenario, bound, eval_key, episodes, with_starts=True)
         others = {n: summarize_with_costs(m) for n, m in starts.items() if n not in agent_names}
-        return summarize_with_costs(metrics), others
-
-    bound_summaries = {
-        name: jax.vmap(functools.partial(bound_summary, name))(by_point, point_scenarios)
-        for name in bounds
-    }
+        bound_summaries[bound_name] = (summarize_with_costs(metrics), others)
     return per_seed, pooled, bound_summaries
 
 
@@ -479,19 +480,21 @@ def drl_runner(
         points: list[dict], stacked: Scenario, key: Array, bounds: Sequence[str] = ()
     ) -> tuple[list[dict], dict[str, np.ndarray]]:
         P = stacked.Phi.shape[0]
-        reps = jax.tree.map(lambda a: jnp.repeat(a, seeds, axis=0), stacked)
         seed_keys = jax.random.split(jax.random.key(train_seed), seeds)
-        keys = seed_keys[jnp.tile(jnp.arange(seeds), P)]
-        hyperparameters = {n: point_hyperparameters(points, P, seeds, c) for n, c in learners}
+        keys = jnp.broadcast_to(seed_keys, (P, seeds))  # the same seeds at every point
+        hyperparameters = {n: {k: v.reshape(P, seeds) for k, v in
+                               point_hyperparameters(points, P, seeds, c).items()}
+                           for n, c in learners}  # fmt: skip
         per_seed, pooled, bound_summaries = devices.to_host(_train_and_evaluate(
-            keys, reps, key, hyperparameters, learners, episodes, P, seeds, tuple(bounds)
+            keys, stacked, key, hyperparameters, learners, episodes, tuple(bounds),
+            devices.batch_mesh(),
         ))  # fmt: skip
         rows, costs = [], {}
         for learner, _ in learners:
             rows += _rows(points, learner, {k: v[: len(points)] for k, v in
                                             pooled[learner].items()}, seeds)  # fmt: skip
             for i in range(seeds):
-                sub = {k: v[i::seeds][: len(points)] for k, v in per_seed[learner].items()}
+                sub = {k: v[: len(points), i] for k, v in per_seed[learner].items()}
                 rows += _rows(points, f"{learner}_seed{i}", sub, seeds=1)
             costs[learner] = pooled[learner]["episode_cost"]
         for bound, (summary, starts) in bound_summaries.items():
