@@ -190,3 +190,15 @@ def test_a_stack_of_one_scenario_evaluates_like_the_scenario():
     single = evaluate(s, "mpc", key, 16)
     assert summary["cost"].shape == (1,) and summary["episode_cost"].shape == (1, 16)
     np.testing.assert_allclose(summary["episode_cost"][0], single.episode_cost, rtol=1e-6)
+
+
+def test_a_stack_that_does_not_divide_over_the_mesh_is_refused():
+    """Refused before anything compiles (only the mesh's size is read: a stand-in)."""
+    from types import SimpleNamespace
+
+    from sc3jax.evaluation import evaluate_stacked
+    from sc3jax.loop.scenario import stack
+
+    stacked = stack([paper_scenario(B_max=b) for b in (40e3, 50e3, 60e3)])
+    with pytest.raises(ValueError, match="scenarios: a stack of 3 does not divide over .* 2 "):
+        evaluate_stacked(stacked, "equal", jax.random.key(0), 4, mesh=SimpleNamespace(size=2))

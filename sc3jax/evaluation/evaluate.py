@@ -379,6 +379,10 @@ def evaluate_stacked(
     (jax 0.10.2) runs a vmap over one scenario far slower, and crashed (SIGSEGV) on mpc's.
     """
     check_episodes(episodes, scenarios)
+    size = scenarios.Phi.shape[0]
+    if mesh is not None and size % mesh.size:
+        raise ValueError(f"scenarios: a stack of {size} does not divide over the mesh's "
+                         f"{mesh.size} devices; pad it first (devices.spread)")  # fmt: skip
     summary, starts = _evaluate_jit(scenarios, _unlabelled(bind(scheme)), key, episodes, True,
                                     mesh=mesh)  # fmt: skip
     return (summary, starts) if with_starts else summary
