@@ -2,12 +2,15 @@
 and the `prescient` bound's gap by restarts (model §3.8, §3.9).
 
     python -m experiments.planner_sizing [--quick] [--out DIR] [--seed 0] [--episodes N]
-                                         [--b-max HZ] [--specs mpc:H=5,S=16 ...]
+        [--system paper] [--b-max HZ] [--versus greedy] [--specs mpc:H=5,S=16 ...]
 
-On the paper scenario at --b-max (50 kHz), every configuration is evaluated on the same
-draws as `greedy`; the table gives the cost, its paired difference to greedy (95% CI)
-and the run time per cycle (all episodes vmapped, compilation excluded). Writes
-planner_sizing.{csv,json} to DIR (runs/planner_sizing).
+On the --system scenario (paper) at --b-max (50 kHz), every configuration is evaluated on
+the same draws (key --seed) as the --versus scheme (greedy); the table gives the cost,
+its paired difference to that scheme (95% CI) and the run time per cycle (all episodes
+vmapped on one device, compilation excluded). E.g. whether a stronger planner beats mpc
+at K = 10 (how much a causal scheme can still gain there): `--system k10 --b-max 75e3
+--versus mpc --specs mpc:H=4,S=8,iters=20`. Writes planner_sizing.{csv,json} to DIR
+(runs/planner_sizing).
 """
 
 from __future__ import annotations
@@ -39,45 +42,83 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     import jax
 
     from sc3jax.evaluation import evaluate_timed, paired_difference
-    from sc3jax.loop.scenario import paper_scenario
 
-    def add(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--episodes", type=int, default=None, help="default 500 (--quick 8)")
-        p.add_argument("--b-max", type=float, default=50e3, help="bandwidth budget in Hz")
-        p.add_argument("--specs", nargs="+", default=None,
-                       help="only these specs (greedy, the reference, is added)")  # fmt: skip
-
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
-    episodes = args.episodes or (8 if args.quick else 500)
-    scenario = paper_scenario(B_max=args.b_max)
+    args = _parse(argv)
+    scenario = _scenario(args)
     key = jax.random.PRNGKey(args.seed)
     out = setup.out_dir(args, NAME)
     clock = setup.RunClock()
-    rows, greedy = [], None
-    chosen = specs(args.quick) if args.specs is None else ["greedy", *args.specs]
-    for spec in dict.fromkeys(chosen):
-        result, compile_s, run_s = evaluate_timed(scenario, spec, key, episodes)
-        greedy = greedy or result
-        diff = paired_difference(result, greedy)
+    rows, reference = [], None
+    chosen = specs(args.quick) if args.specs is None else args.specs
+    for spec in dict.fromkeys([args.versus, *chosen]):
+        result, compile_s, run_s = evaluate_timed(scenario, spec, key, args.episodes)
+        reference = reference or result
+        diff = paired_difference(result, reference)
         rows.append({
             "scheme": spec, "cost": result.cost_mean, "cost_ci95": result.cost_ci95,
             "expected_cost": result.expected_cost, "diverged": result.diverged,
-            "diff_vs_greedy": diff.diff_mean, "diff_ci95": diff.diff_ci95,
+            "versus": args.versus, "diff_mean": diff.diff_mean, "diff_ci95": diff.diff_ci95,
             "verdict": diff.verdict, "compile_s": compile_s, "run_s": run_s,
-            "us_per_cycle": 1e6 * run_s / (episodes * scenario.horizon),
+            "us_per_cycle": 1e6 * run_s / (args.episodes * scenario.horizon),
         })  # fmt: skip
         print(_line(rows[-1]), flush=True)
     paths = setup.output_paths(out, NAME)
     write_csv(rows, paths["csv"])
-    budget = {"episodes": episodes, "B_max": args.b_max}
+    budget = {"episodes": args.episodes, "system": args.system, "B_max": args.b_max,
+              "versus": args.versus}  # fmt: skip
     setup.write_json(paths["json"], {**clock.info(args.quick, budget), "rows": rows})
     return {"rows": rows}
 
 
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    """The flags, each checked before anything compiles (a bad one: usage error, exit 2)."""
+    from sc3jax.loop.scenario import SYSTEMS
+    from sc3jax.schemes.registry import get_scheme
+
+    def add(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--episodes", type=int, default=None, help="default 500 (--quick 8)")
+        p.add_argument("--system", default="paper", choices=SYSTEMS)
+        p.add_argument("--b-max", type=float, default=50e3, help="bandwidth budget in Hz")
+        p.add_argument(
+            "--versus",
+            default="greedy",
+            metavar="SCHEME",
+            help="the reference of the paired differences (evaluated first)",
+        )
+        p.add_argument("--specs", nargs="+", default=None,
+                       help="only these specs (the --versus scheme is added)")  # fmt: skip
+
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    if args.episodes is None:
+        args.episodes = 8 if args.quick else 500
+    if args.episodes < 2:
+        setup.usage_error(NAME, f"--episodes: must be >= 2 (a CI needs two), got {args.episodes}")
+    for spec in [args.versus, *(args.specs or [])]:
+        try:
+            get_scheme(spec)
+        except ValueError as err:
+            flag = "--versus" if spec == args.versus else "--specs"
+            setup.usage_error(NAME, f"{flag}: {err}")
+    _scenario(args)  # a bad budget is a usage error before anything compiles
+    return args
+
+
+def _scenario(args: argparse.Namespace):
+    """The --system scenario at --b-max (validated: a bad budget is a usage error)."""
+    from sc3jax.loop.scenario import paper_scenario
+
+    if not 0 < args.b_max < float("inf"):
+        setup.usage_error(NAME, f"--b-max: must be a finite number of Hz > 0, got {args.b_max}")
+    try:
+        return paper_scenario(system=args.system, B_max=args.b_max)
+    except ValueError as err:
+        setup.usage_error(NAME, f"--b-max: {err}")
+
+
 def _line(r: dict) -> str:
     return (f"{r['scheme']:<34}{r['cost']:>8.4f} ± {r['cost_ci95']:<7.3f}"
-            f"exp {r['expected_cost']:<8.4f}vs greedy {r['diff_vs_greedy']:+.4f} ± "
-            f"{r['diff_ci95']:.4f} {r['verdict']:<7}{r['us_per_cycle']:>9.1f} µs/cycle "
+            f"exp {r['expected_cost']:<8.4f}vs {r['versus']} {r['diff_mean']:+.5f} ± "
+            f"{r['diff_ci95']:.5f} {r['verdict']:<7}{r['us_per_cycle']:>9.1f} µs/cycle "
             f"(compile {r['compile_s']:.0f} s)")  # fmt: skip
 
 

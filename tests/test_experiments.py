@@ -39,7 +39,7 @@ MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGUR
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
            "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
            "transfer", "profile_floor", "bench_evaluate", "best_learned",
-           "apg_ablation", "bench_batch_of_one")  # fmt: skip
+           "apg_ablation", "bench_batch_of_one", "planner_sizing")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -418,6 +418,21 @@ def test_bench_batch_of_one_times_both_programs_and_they_agree(tmp_path, monkeyp
     assert json.loads((tmp_path / "bench_batch_of_one.json").read_text())["devices"] >= 1
 
 
+def test_planner_sizing_pairs_every_spec_with_the_versus_scheme(tmp_path):
+    """At K = 10 against greedy (evaluated first, so its own difference is 0): equal's
+    split costs more on the same draws, and the files carry the system and the reference."""
+    payload = importlib.import_module("experiments.planner_sizing").main(
+        ["--system", "k10", "--b-max", "75e3", "--versus", "greedy", "--specs", "equal",
+         "greedy", "--episodes", "4", "--out", str(tmp_path)]
+    )  # fmt: skip
+    rows = payload["rows"]
+    assert [r["scheme"] for r in rows] == ["greedy", "equal"]  # the repeat evaluated once
+    assert rows[0]["diff_mean"] == 0 and {r["versus"] for r in rows} == {"greedy"}
+    assert rows[1]["diff_mean"] > 0 and rows[1]["us_per_cycle"] > 0
+    saved = json.loads((tmp_path / "planner_sizing.json").read_text())
+    assert saved["budget"]["system"] == "k10" and saved["budget"]["versus"] == "greedy"
+
+
 @pytest.mark.slow  # two interpreters, each compiling an evaluation
 def test_bench_evaluate_runs_on_one_device_and_on_two(tmp_path):
     payload = importlib.import_module("experiments.bench_evaluate").main(
@@ -538,6 +553,10 @@ def test_cached_references_are_read_back_and_a_tampered_file_recomputed(tmp_path
      ("apg_ablation", ["--references", "prescient"], "--references"),
      ("apg_ablation", ["--episodes", "1"], "--episodes"),
      ("bench_batch_of_one", ["--b-max", "-5"], "--b-max"),
+     ("planner_sizing", ["--versus", "nope"], "--versus"),
+     ("planner_sizing", ["--specs", "mpc:H=99"], "--specs"),
+     ("planner_sizing", ["--episodes", "1"], "--episodes"),
+     ("planner_sizing", ["--system", "k10", "--b-max", "1e60"], "--b-max"),
      ("bench_batch_of_one", ["--variant", '{"hiden": 8}'], """--variant '{"hiden": 8}'""")],
 )  # fmt: skip
 def test_scripts_refuse_bad_flags(capsys, script, argv, flag):
