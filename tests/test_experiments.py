@@ -419,18 +419,19 @@ def test_bench_batch_of_one_times_both_programs_and_they_agree(tmp_path, monkeyp
 
 
 def test_planner_sizing_pairs_every_spec_with_the_versus_scheme(tmp_path):
-    """At K = 10 against greedy (evaluated first, so its own difference is 0): equal's
-    split costs more on the same draws, and the files carry the system and the reference."""
+    """At K = 10 against equal (evaluated first, so its own difference is 0): `full` (every
+    sensor the whole budget, a non-causal reference) costs less on the same draws, and the
+    files carry the system and the reference."""
     payload = importlib.import_module("experiments.planner_sizing").main(
-        ["--system", "k10", "--b-max", "75e3", "--versus", "greedy", "--specs", "equal",
-         "greedy", "--episodes", "4", "--out", str(tmp_path)]
+        ["--system", "k10", "--b-max", "75e3", "--versus", "equal", "--specs", "full",
+         "equal", "--episodes", "4", "--out", str(tmp_path)]
     )  # fmt: skip
     rows = payload["rows"]
-    assert [r["scheme"] for r in rows] == ["greedy", "equal"]  # the repeat evaluated once
-    assert rows[0]["diff_mean"] == 0 and {r["versus"] for r in rows} == {"greedy"}
-    assert rows[1]["diff_mean"] > 0 and rows[1]["us_per_cycle"] > 0
+    assert [r["scheme"] for r in rows] == ["equal", "full"]  # the repeat evaluated once
+    assert rows[0]["diff_mean"] == 0 and {r["versus"] for r in rows} == {"equal"}
+    assert rows[1]["diff_mean"] < 0 and rows[1]["us_per_cycle"] > 0
     saved = json.loads((tmp_path / "planner_sizing.json").read_text())
-    assert saved["budget"]["system"] == "k10" and saved["budget"]["versus"] == "greedy"
+    assert saved["budget"]["system"] == "k10" and saved["budget"]["versus"] == "equal"
 
 
 @pytest.mark.slow  # two interpreters, each compiling an evaluation
