@@ -420,7 +420,7 @@ def test_bench_batch_of_one_times_both_programs_and_they_agree(tmp_path, monkeyp
 
 def test_planner_sizing_pairs_every_spec_with_the_versus_scheme(tmp_path):
     """At K = 10 against equal (evaluated first, so its own difference is 0): `full` (every
-    sensor the whole budget, a non-causal reference) costs less on the same draws, and the
+    sensor the whole budget: a reference over the budget) costs less on the same draws, and the
     files carry the system and the reference."""
     payload = importlib.import_module("experiments.planner_sizing").main(
         ["--system", "k10", "--b-max", "75e3", "--versus", "equal", "--specs", "full",
