@@ -44,7 +44,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     from sc3jax.evaluation import evaluate_timed, paired_difference
 
     args = _parse(argv)
-    scenario = _scenario(args)
+    scenario = args.scenario
     key = jax.random.PRNGKey(args.seed)
     out = setup.out_dir(args, NAME)
     clock = setup.RunClock()
@@ -99,7 +99,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         except ValueError as err:
             flag = "--versus" if spec == args.versus else "--specs"
             setup.usage_error(NAME, f"{flag}: {err}")
-    _scenario(args)  # a bad budget is a usage error before anything compiles
+    args.scenario = _scenario(args)  # a bad budget: usage error before anything compiles
     return args
 
 
