@@ -94,7 +94,7 @@ def test_four_fake_devices_equal_one(tmp_path):
     """4 points over 4 devices: each device evaluates, trains and evaluates its agent on a
     block of one point (unbatched, `devices.map_blocks`); the rows are one device's.
     greedy is left out: its search's discrete choices flip under float rounding, so its
-    costs move by up to 1e-3 between batchings, on one device too."""
+    costs move by up to 2e-3 between batchings, on one device too."""
     script = textwrap.dedent(f"""
         import json, sys, sc3jax
         sc3jax.configure_cpu(devices=int(sys.argv[1]))
