@@ -198,9 +198,22 @@ def test_evaluate_splits_the_episodes_over_the_devices_and_plays_the_same_ones()
     np.testing.assert_allclose(out["spread"], out["one"], rtol=1e-5)
 
 
+#: A sweep whose drl hook trains: 2 points, one per process (each device's block of one).
+DRL_SWEEP = ["sweep", "--grid", "B_max=40e3,60e3", "--schemes", "equal", "drl", "--episodes",
+             "8", "--chunk-size", "2", "--seeds", "1", "--algo", "apg", "--total-steps", "256",
+             "--num-envs", "8", "--window", "8"]  # fmt: skip
+
+
 @pytest.mark.slow  # three interpreters, each compiling the sweep
-def test_a_sweep_as_two_processes_writes_the_csv_of_one_process(tmp_path: Path):
-    command = [sys.executable, "-m", "sc3jax", *SWEEP]
+@pytest.mark.parametrize(
+    ("arguments", "rows", "chunks"),
+    [(SWEEP, 6 * 2, 2), (DRL_SWEEP, 2 * 3, 1)],  # equal, greedy; equal, drl, drl_seed0
+    ids=["baselines", "drl"],
+)
+def test_a_sweep_as_two_processes_writes_the_csv_of_one_process(
+    tmp_path: Path, arguments: list[str], rows: int, chunks: int
+):
+    command = [sys.executable, "-m", "sc3jax", *arguments]
     one = subprocess.run([*command, "--out", str(tmp_path / "one")], env=_env(2),
                          capture_output=True, text=True)  # fmt: skip
     assert one.returncode == 0, one.stderr[-2000:]
@@ -214,9 +227,9 @@ def test_a_sweep_as_two_processes_writes_the_csv_of_one_process(tmp_path: Path):
         assert worker.returncode == 0, err[-2000:]
     expected = (tmp_path / "one" / "results.csv").read_text()
     assert (tmp_path / "two" / "results.csv").read_text() == expected
-    assert len(expected.splitlines()) == 1 + 12  # header, 6 points x 2 schemes
-    chunks = sorted(p.name for p in (tmp_path / "two" / "chunks").iterdir())
-    assert chunks == ["chunk_0000.json", "chunk_0001.json"]  # written once, by process 0
+    assert len(expected.splitlines()) == 1 + rows  # header, points x row names
+    written = sorted(p.name for p in (tmp_path / "two" / "chunks").iterdir())
+    assert written == [f"chunk_{c:04d}.json" for c in range(chunks)]  # once, by process 0
 
 
 def _as_two_processes(arguments: list[str]) -> None:
