@@ -196,14 +196,8 @@ def compiled_train(
             return make_train(dataclasses.replace(config, **values))(key, scenario)
     else:
         fn = make_train(config)
-    return jax.jit(_mapped(fn, batched, mesh), compiler_options=dict(options) or None)
-
-
-def _mapped(
-    fn: Callable, batched: bool, mesh: Mesh | None, in_axes: tuple[int | None, ...] | None = None
-) -> Callable:
-    """`fn` itself, or mapped over the leading axis: per device block on `mesh`."""
-    return devices.map_stack(fn, in_axes, mesh) if batched else fn
+    fn = devices.map_stack(fn, mesh=mesh) if batched else fn
+    return jax.jit(fn, compiler_options=dict(options) or None)
 
 
 Step = Callable[[Any, Scenario], tuple[Any, dict[str, Array]]]
@@ -262,7 +256,7 @@ def compiled_segment(
                                            length=length)  # fmt: skip
         return state, metrics
 
-    fn = _mapped(segment, batched, mesh, in_axes=(0, 0, None))
+    fn = devices.map_stack(segment, (0, 0, None), mesh) if batched else segment
     return jax.jit(fn, compiler_options=dict(options) or None)
 
 
