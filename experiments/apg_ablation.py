@@ -78,15 +78,19 @@ def _parse(argv: Sequence[str] | None):
     return args
 
 
-def one_point_grid(system: str, b_max_khz: float, script: str = NAME):
-    """The one-point grid (--system, --b-max kHz), checked as a sweep's axis is; a bad
-    value is `script`'s usage error."""
+#: Hz per unit of a --b-max flag.
+BUDGET_UNITS = {"Hz": 1.0, "kHz": 1e3}
+
+
+def one_point_grid(system: str, b_max: float, script: str = NAME, unit: str = "kHz"):
+    """The one-point grid (--system, --b-max in `unit`), checked as a sweep's axis is; a
+    bad value is `script`'s usage error."""
     from sc3jax.evaluation.sweep import Grid
 
-    if not 0 < b_max_khz < float("inf"):
-        setup.usage_error(script, f"--b-max: must be a finite number of kHz > 0, got {b_max_khz}")
+    if not 0 < b_max < float("inf"):
+        setup.usage_error(script, f"--b-max: must be a finite number of {unit} > 0, got {b_max}")
     try:
-        return Grid(axes={"B_max": (b_max_khz * 1e3,)}, system=system)
+        return Grid(axes={"B_max": (b_max * BUDGET_UNITS[unit],)}, system=system)
     except ValueError as err:
         setup.usage_error(script, f"--b-max: {err}")
 

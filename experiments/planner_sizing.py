@@ -104,13 +104,14 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def _scenario(args: argparse.Namespace):
-    """The --system scenario at --b-max (validated: a bad budget is a usage error)."""
-    from sc3jax.loop.scenario import paper_scenario
+    """The --system scenario at --b-max Hz (checked as a sweep's axis is: a bad budget is a
+    usage error)."""
+    from experiments.apg_ablation import one_point_grid
 
-    if not 0 < args.b_max < float("inf"):
-        setup.usage_error(NAME, f"--b-max: must be a finite number of Hz > 0, got {args.b_max}")
+    grid = one_point_grid(args.system, args.b_max, NAME, unit="Hz")
+    (point,) = grid.points()
     try:
-        return paper_scenario(system=args.system, B_max=args.b_max)
+        return grid.scenario(point)
     except ValueError as err:
         setup.usage_error(NAME, f"--b-max: {err}")
 
