@@ -53,7 +53,8 @@ _init_state = jax.jit(apg.init_state, static_argnums=(2,))
 @pytest.mark.parametrize(
     "prior, num_sensors",
     [("sensing", 5), pytest.param("greedy", 3, marks=pytest.mark.slow),
-     pytest.param("greedy", 8, marks=pytest.mark.slow)],  # greedy's K×K and n×n forms
+     pytest.param("greedy", 8, marks=pytest.mark.slow),  # greedy's K×K and n×n forms
+     pytest.param("mpc", 3, marks=pytest.mark.slow)],  # preset mpc_residual's prior
 )  # fmt: skip
 def test_untrained_residual_allocates_its_prior(prior, num_sensors):
     """A fresh residual actor (zero output layer) allocates its prior's bandwidths, computed

@@ -96,12 +96,21 @@ NETWORKS = ("three_path", "tokens")
 #: the same trainer for 3906 gradient steps of 32 environments (2e6 env steps, five times
 #: the defaults'), which beats mpc with 3/3 seeds where 4e5 tied it (100 kHz, T = 2 ms;
 #: README "The best learned allocator"); "tokens" the sensor-token actor (model §6.4),
-#: which transfers across K.
+#: which transfers across K; "greedy_residual" and "mpc_residual" that actor correcting
+#: the scheme's own allocation, the latter for 100 gradient steps (mpc runs in every
+#: training cycle): at K = n = 10, 100 kHz it beats mpc where "best" ties it (README).
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "best": {"total_steps": 2_000_000, "num_envs": 32},
     "tokens": {"network": "tokens", "normalize_obs": False},
     "greedy_residual": {"network": "tokens", "normalize_obs": False, "prior": "greedy"},
+    "mpc_residual": {
+        "network": "tokens",
+        "normalize_obs": False,
+        "prior": "mpc",
+        "total_steps": 51_200,
+        "num_envs": 32,
+    },
 }
 #: The float fields `train_many` can trace (arithmetic only).
 TRACEABLE = ("learning_rate", "max_grad_norm")
