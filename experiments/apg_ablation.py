@@ -95,6 +95,16 @@ def one_point_grid(system: str, b_max: float, script: str = NAME, unit: str = "k
         setup.usage_error(script, f"--b-max: {err}")
 
 
+def one_point_scenario(grid, script: str = NAME):
+    """The scenario of `one_point_grid`'s point; a budget the compute dtype cannot hold is
+    `script`'s usage error naming --b-max."""
+    (point,) = grid.points()
+    try:
+        return grid.scenario(point)
+    except ValueError as err:
+        setup.usage_error(script, f"--b-max: {err}")
+
+
 def _check_references(names: Sequence[str]) -> None:
     from sc3jax.schemes.registry import causal_scheme_names, is_causal_scheme
 
@@ -154,11 +164,8 @@ def _seed_rows(label: str, results: list, base: list, refs: dict[str, Any]) -> l
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = _parse(argv)
     setup.configure_cpu()  # one device per core: `train_many` shards the agents over them
-    (point,) = args.grid.points()
-    try:  # on the host, before anything compiles (configured first: it makes arrays)
-        scenario = args.grid.scenario(point)
-    except ValueError as err:
-        setup.usage_error(NAME, f"--b-max: {err}")
+    # on the host, before anything compiles (configured first: it makes arrays)
+    scenario = one_point_scenario(args.grid)
     import jax
 
     from sc3jax import agents
@@ -197,7 +204,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     setup.write_rows_csv(paths["csv"], rows)
     references = {name: result.to_dict() for name, result in refs.items()}
     budget = {"seeds": args.seeds, "episodes": args.episodes, "system": args.system,
-              "B_max": point["B_max"], "references": references,
+              "B_max": args.grid.points()[0]["B_max"], "references": references,
               "references_read": read}  # fmt: skip
     payload = {"rows": rows, "variants": summary, "run": clock.info(args.quick, budget),
                "scenario": scenario.to_dict(), "seed": args.seed}  # fmt: skip

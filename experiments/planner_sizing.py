@@ -106,14 +106,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
 def _scenario(args: argparse.Namespace):
     """The --system scenario at --b-max Hz (checked as a sweep's axis is: a bad budget is a
     usage error)."""
-    from experiments.apg_ablation import one_point_grid
+    from experiments.apg_ablation import one_point_grid, one_point_scenario
 
-    grid = one_point_grid(args.system, args.b_max, NAME, unit="Hz")
-    (point,) = grid.points()
-    try:
-        return grid.scenario(point)
-    except ValueError as err:
-        setup.usage_error(NAME, f"--b-max: {err}")
+    return one_point_scenario(one_point_grid(args.system, args.b_max, NAME, unit="Hz"), NAME)
 
 
 def _line(r: dict) -> str:
