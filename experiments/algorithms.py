@@ -117,7 +117,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                        help="the algorithms to train (default: all)")  # fmt: skip
 
     setup.configure_cpu()
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     clock = setup.RunClock()
     algorithms = list(dict.fromkeys(args.algorithms))  # in the order given, once each
     name = NAME if set(algorithms) == set(ALGORITHMS) else "_".join([NAME, *algorithms])

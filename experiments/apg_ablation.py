@@ -1,12 +1,13 @@
 """Which APG settings matter? Variants of the default agent at one point, paired with the first.
 
-    python -m experiments.apg_ablation [--quick] [--out DIR] [--seed 0]
+    python -m experiments.apg_ablation [--quick] [--out DIR] [--seed 0] [--train-seed N]
         [--system k10] [--b-max KHZ (100)] [--variant JSON ...] [--seeds 4]
         [--episodes 1000] [--references greedy] [--reference-cache DIR]
 
 Each `--variant` is a JSON object of `APGConfig` fields over the preset `best` (`{}` is
 the default agent itself, what `sc3jax train` trains); the first variant is the base.
-Every variant trains `--seeds` agents from the same training keys (`--seed`) in one
+Every variant trains `--seeds` agents from the same training keys (split(key(N), --seeds),
+N = `--train-seed`, default `--seed`; another N adds seeds to a finished run) in one
 vmapped program, and every agent and every `--references` scheme (causal, registered) is
 evaluated on the same `--episodes` episodes (evaluation key `--seed` + 1, never a
 training key; best_learned's episodes), the references read from `--reference-cache`
@@ -54,16 +55,20 @@ def _parse(argv: Sequence[str] | None):
                        help="APGConfig fields over preset best (repeat; first: base)")  # fmt: skip
         p.add_argument("--references", nargs="+", default=["greedy"], metavar="SCHEME")
         sweeps.add_reference_cache_arg(p)
+        p.add_argument("--train-seed", type=setup.seed_int, default=None, metavar="N",
+                       help="training keys split(key(N), --seeds) (default --seed; the "
+                            "evaluation key stays --seed + 1)")  # fmt: skip
         for name in FULL:
             p.add_argument("--" + name, type=int, default=None)
 
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     for name, value in (QUICK if args.quick else FULL).items():
         if getattr(args, name) is None:
             setattr(args, name, value)
         low = 2 if name == "episodes" else 1
         if getattr(args, name) < low:
             setup.usage_error(NAME, f"--{name}: must be >= {low}")
+    args.train_seed = args.seed if args.train_seed is None else args.train_seed
     point = QUICK_POINT if args.quick else FULL_POINT
     args.system = args.system or point["system"]
     args.b_max = point["b_max"] if args.b_max is None else args.b_max
@@ -143,14 +148,18 @@ def _label(fields: dict[str, Any]) -> str:
     return ", ".join(f"{k}={v}" for k, v in fields.items()) or "best"
 
 
-def _seed_rows(label: str, results: list, base: list, refs: dict[str, Any]) -> list[dict]:
-    """One row per seed: its cost and its paired differences to the base's agent of the
-    same seed and to every reference (mean, 95% CI, verdict)."""
+def _seed_rows(
+    label: str, results: list, base: list, refs: dict[str, Any], train_seed: int
+) -> list[dict]:
+    """One row per seed (`seed` i: training key split(key(train_seed), n)[i]): its cost
+    and its paired differences to the base's agent of the same seed and to every
+    reference (mean, 95% CI, verdict)."""
     from sc3jax.evaluation.evaluate import paired_difference
 
     rows = []
     for seed, (result, base_result) in enumerate(zip(results, base, strict=True)):
-        row = {"variant": label, "seed": seed, "cost_mean": result.cost_mean,
+        row = {"variant": label, "train_seed": train_seed, "seed": seed,
+               "cost_mean": result.cost_mean,
                "cost_ci95": result.cost_ci95, "diverged": result.diverged}  # fmt: skip
         for ref_name, ref in (("base", base_result), *refs.items()):
             diff = paired_difference(result, ref)
@@ -180,7 +189,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     refs, read = sweeps.cached_references(scenario, args.references, eval_seed,
                                           args.episodes, cache)  # fmt: skip
     print(f"references {', '.join(refs)}: {'read back from' if read else 'written to'} {cache}")
-    keys = jax.random.split(jax.random.key(args.seed), args.seeds)
+    keys = jax.random.split(jax.random.key(args.train_seed), args.seeds)
     rows, base, summary = [], None, []
     for fields, config in args.variants:
         label = _label(fields)
@@ -191,7 +200,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                    for scheme in agents.seed_schemes(states, config, "apg")]  # fmt: skip
         if base is None:
             base = results
-        rows += _seed_rows(label, results, base, refs)
+        rows += _seed_rows(label, results, base, refs, args.train_seed)
         averaged = paired_difference(pooled(label, results), pooled("base", base))
         summary.append({"variant": label, "fields": fields, "config": dataclasses.asdict(config),
                         "train_seconds": timer.seconds, **averaged.to_dict(),
@@ -207,7 +216,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
               "B_max": args.grid.points()[0]["B_max"], "references": references,
               "references_read": read}  # fmt: skip
     payload = {"rows": rows, "variants": summary, "run": clock.info(args.quick, budget),
-               "scenario": scenario.to_dict(), "seed": args.seed}  # fmt: skip
+               "scenario": scenario.to_dict(), "seed": args.seed,
+               "train_seed": args.train_seed}  # fmt: skip
     setup.write_json(paths["json"], payload)
     print(f"wrote {paths['csv']} and {paths['json']} in {clock.seconds():.0f} s")
     return payload

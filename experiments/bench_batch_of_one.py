@@ -45,7 +45,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         p.add_argument("--variant", default=DEFAULT_VARIANT, metavar="JSON",
                        help="APGConfig fields over preset best")  # fmt: skip
 
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     one_point_grid(args.system, args.b_max, NAME)
     args.fields, args.config = parse_variant(args.variant, script=NAME)
     return args

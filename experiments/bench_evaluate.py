@@ -36,7 +36,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         p.add_argument("--devices", type=int, default=2, help="the split run's device count")
         p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
 
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     if args.episodes < 2:
         setup.usage_error(NAME, f"--episodes: must be >= 2, got {args.episodes}")
     if args.devices < 2:

@@ -163,7 +163,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
                        help="largest K of the PPO update series (n=4 family; 0: none)")  # fmt: skip
         p.add_argument("--repeats", type=int, default=3)
 
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     defaults = {"sensors": SENSORS, "square": SQUARE, "envs": 64, "step_envs": 4096}
     for field, value in defaults.items():
         if getattr(args, field) is None:

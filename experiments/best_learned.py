@@ -77,7 +77,7 @@ def _parse(argv: Sequence[str] | None):
         for name in FULL:
             p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
 
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     budget = QUICK if args.quick else FULL
     for name, value in budget.items():
         if getattr(args, name) is None:

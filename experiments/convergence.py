@@ -96,7 +96,7 @@ def print_summary(rows: list[dict], final: dict[str, dict], b: dict[str, Any]) -
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     setup.configure_cpu()
     clock = setup.RunClock()
-    args = setup.parse_args(DESCRIPTION, argv)
+    args = setup.parse_args(DESCRIPTION, argv, name=NAME)
     out = setup.out_dir(args, NAME)
     b = budgets.budget(args.quick)
     config = budgets.ppo_config(args.quick)

@@ -196,7 +196,7 @@ class CostFigure:
 def run_cost_figure(fig: CostFigure, argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Parse `argv`, run the sweep, write CSV / PNG / JSON, print the table."""
     clock = setup.RunClock()
-    args = setup.parse_args(fig.description, argv, add=sweeps.add_spec_args)
+    args = setup.parse_args(fig.description, argv, add=sweeps.add_spec_args, name=fig.name)
     out = setup.out_dir(args, fig.name)
     spec = sweeps.spec_from_args(fig.spec, args, fig.x)
     merged = Merged.read(Path(args.merge), fig, spec, args) if args.merge else None
@@ -246,7 +246,7 @@ def run_derived_figure(fig: DerivedFigure, argv: Sequence[str] | None = None) ->
     directory is beside the output — then draw, print the metrics table and write
     name.{csv,json}."""
     clock = setup.RunClock()
-    args = setup.parse_args(fig.description, argv)
+    args = setup.parse_args(fig.description, argv, name=fig.name)
     out = setup.out_dir(args, fig.name)
     src = fig.source
     result = sweeps.figure_sweep(args, out, src.spec, reuse_from=src.name)
@@ -284,7 +284,7 @@ class ShareFigure:
 def run_share_figure(fig: ShareFigure, argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Parse `argv`, run the (drl-only) sweep, write CSV / PNG / JSON, print the table."""
     clock = setup.RunClock()
-    args = setup.parse_args(fig.description, argv)
+    args = setup.parse_args(fig.description, argv, name=fig.name)
     out = setup.out_dir(args, fig.name)
     spec = fig.spec
     result = sweeps.figure_sweep(args, out, spec)

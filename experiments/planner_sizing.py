@@ -88,7 +88,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         p.add_argument("--specs", nargs="+", default=None,
                        help="only these specs (the --versus scheme is added)")  # fmt: skip
 
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     if args.episodes is None:
         args.episodes = 8 if args.quick else 500
     if args.episodes < 2:

@@ -46,7 +46,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """The common options (`setup.parse_args`; the chunk size defaults to the whole grid,
     at most 8 points) and the options of this figure."""
-    return setup.parse_args(__doc__.splitlines()[0], argv, _add_options)
+    return setup.parse_args(__doc__.splitlines()[0], argv, _add_options, name=NAME)
 
 
 def settings(args: argparse.Namespace) -> dict[str, Any]:

@@ -39,17 +39,37 @@ def configure_cpu(sharded: bool = True) -> str:
     return sc3jax.configure_cpu(devices=host_devices() if sharded else None)
 
 
+def seed_int(text: str) -> int:
+    """An argparse type: an integer in jax.random.key's range (`sc3jax.cli.SEED_RANGE`),
+    else argparse's usage error naming the flag and the range (exit status 2)."""
+    from sc3jax.cli import SEED_RANGE
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or not SEED_RANGE[0] <= value <= SEED_RANGE[1]:
+        raise argparse.ArgumentTypeError(f"must be an integer in [-2**63, 2**63 - 1], got {text}")
+    return value
+
+
 def parse_args(
     description: str,
     argv: Sequence[str] | None = None,
     add: Callable[[argparse.ArgumentParser], None] | None = None,
+    *,
+    name: str,
 ) -> argparse.Namespace:
     """The common options (`--quick`, `--out`, `--seed`, `--chunk-size`, `--quiet`), plus
-    any that `add(parser)` adds; `argv=None` reads sys.argv."""
-    p = argparse.ArgumentParser(description=description)
+    any that `add(parser)` adds; `argv=None` reads sys.argv. A flag argparse refuses (a
+    type, a choice, a seed out of range) is one line "name: error: ..." and exit status 2,
+    as a `usage_error`."""
+    from sc3jax.cli import OneLineParser
+
+    p = OneLineParser(prog=name, description=description)
     p.add_argument("--quick", action="store_true", help="tiny budgets (CI smoke run)")
     p.add_argument("--out", default=None, help="output directory (default runs/<figure>)")
-    p.add_argument("--seed", type=int, default=0, help="evaluation and training seed")
+    p.add_argument("--seed", type=seed_int, default=0, help="evaluation and training seed")
     p.add_argument(
         "--chunk-size",
         type=int,

@@ -55,7 +55,7 @@ def _parse(argv: Sequence[str] | None):
         p.add_argument("--greedy-max", type=int, default=20,
                        help="largest K at which greedy is evaluated")  # fmt: skip
 
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     defaults = QUICK if args.quick else FULL
     for name, value in defaults.items():
         if getattr(args, name) is None:

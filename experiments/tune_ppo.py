@@ -40,7 +40,7 @@ def _parse(argv: Sequence[str] | None):
         for name in FULL:
             p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
 
-    args = setup.parse_args(__doc__.splitlines()[0], argv, add)
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     for name, value in (QUICK if args.quick else FULL).items():
         if getattr(args, name) is None:
             setattr(args, name, value)

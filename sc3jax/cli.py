@@ -723,7 +723,7 @@ def _add_paired_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
-class _Parser(argparse.ArgumentParser):
+class OneLineParser(argparse.ArgumentParser):
     """argparse with a one-line error (the usage block is for --help, not for a typo)."""
 
     def error(self, message: str) -> NoReturn:
@@ -732,7 +732,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The `sc3jax` argument parser (choices and agent flags from the registries)."""
-    parser = _Parser(
+    parser = OneLineParser(
         prog="sc3jax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--version", action="version",
@@ -833,7 +833,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_cpu()  # before JAX starts its CPU backend; a user's XLA_FLAGS win
     try:
         args = build_parser().parse_args(argv)
-    except SystemExit as done:  # --help (0) or a one-line usage error (2, `_Parser`)
+    except SystemExit as done:  # --help (0) or a one-line usage error (2, `OneLineParser`)
         return done.code if isinstance(done.code, int) else 2
     args.argv = list(sys.argv[1:] if argv is None else argv)
     try:

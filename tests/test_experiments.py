@@ -109,21 +109,49 @@ def _check_sweep_rows(rows: list[dict], axes: list[str], spec: sweeps.SweepSpec)
 
 
 def test_parse_args_takes_argv():
-    args = setup.parse_args("x", ["--quick", "--out", "somewhere", "--seed", "3"])
+    args = setup.parse_args("x", ["--quick", "--out", "somewhere", "--seed", "3"], name="x")
     assert args.quick and args.out == "somewhere" and args.seed == 3
+    assert setup.parse_args("x", ["--seed", str(-(2**63))], name="x").seed == -(2**63)
+
+
+def test_apg_ablation_train_seed_defaults_to_the_seed():
+    """--train-seed picks other training keys (more seeds for a finished run); without it
+    the training keys come from --seed, as before the flag."""
+    parse = importlib.import_module("experiments.apg_ablation")._parse
+    assert parse(["--quick", "--seed", "4"]).train_seed == 4
+    args = parse(["--quick", "--seed", "4", "--train-seed", "1"])
+    assert (args.seed, args.train_seed) == (4, 1)
+
+
+@pytest.mark.parametrize(
+    ("script", "argv", "flag"),
+    [("apg_ablation", ["--seed", str(2**63)], "--seed"),  # past jax.random.key's int64
+     ("apg_ablation", ["--train-seed", "1.5"], "--train-seed"),
+     ("planner_sizing", ["--seed", str(-(2**63) - 1)], "--seed"),
+     ("best_learned", ["--seeds", "two"], "--seeds"),
+     ("cost_vs_bmax", ["--seed", "1e3"], "--seed")],
+)  # fmt: skip
+def test_scripts_refuse_what_argparse_refuses_in_one_line(capsys, script, argv, flag):
+    """A value argparse refuses (a seed outside int64, a non-integer) exits with status 2
+    and one line naming the script and the flag, not argparse's usage block."""
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module(f"experiments.{script}").main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"{script}: error: argument {flag}: ") and "\n" not in err
 
 
 def test_figure_budget_takes_the_spec_then_the_flag_episodes():
     spec = sweeps.SweepSpec(axes={"B_max": (1e4,)}, quick={"B_max": (1e4,)}, episodes=300)
 
     def episodes(*argv: str) -> int:
-        args = setup.parse_args("x", list(argv), sweeps.add_spec_args)
+        args = setup.parse_args("x", list(argv), sweeps.add_spec_args, name="x")
         return sweeps.figure_budget(args, spec)["episodes"]
 
     assert episodes() == 300
     assert episodes("--quick") == budgets.budget(True)["episodes"]  # quick keeps its budget
     assert episodes("--episodes", "7") == episodes("--quick", "--episodes", "7") == 7
-    assert sweeps.figure_budget(setup.parse_args("x", []), sweeps.SweepSpec({}, {}))[
+    assert sweeps.figure_budget(setup.parse_args("x", [], name="x"), sweeps.SweepSpec({}, {}))[
         "episodes"] == budgets.budget(False)["episodes"]  # fmt: skip
     with pytest.raises(SystemExit):
         episodes("--episodes", "0")
@@ -196,7 +224,7 @@ def test_merge_completes_a_figure_and_checks_the_shared_scheme(quick_equal, tmp_
 def test_learned_rows_are_any_of_drl_and_apg():
     """The figure's trainer trains what its schemes name: PPO ("drl") and APG in one
     program (PPO's settings first, so earlier chunks stay valid), APG alone, or nothing."""
-    args = setup.parse_args("x", ["--quick"], sweeps.add_spec_args)
+    args = setup.parse_args("x", ["--quick"], sweeps.add_spec_args, name="x")
 
     def runner(*schemes: str):
         return sweeps.learned_rows_runner(args, sweeps.SweepSpec({}, {}, schemes=schemes))
