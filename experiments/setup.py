@@ -42,14 +42,15 @@ def configure_cpu(sharded: bool = True) -> str:
 def seed_int(text: str) -> int:
     """An argparse type: an integer in jax.random.key's range (`sc3jax.cli.SEED_RANGE`),
     else argparse's usage error naming the flag and the range (exit status 2)."""
-    from sc3jax.cli import SEED_RANGE
+    from sc3jax.cli import seed_range_problem
 
     try:
         value = int(text)
     except ValueError:
-        value = None
-    if value is None or not SEED_RANGE[0] <= value <= SEED_RANGE[1]:
-        raise argparse.ArgumentTypeError(f"must be an integer in [-2**63, 2**63 - 1], got {text}")
+        raise argparse.ArgumentTypeError(seed_range_problem(text)) from None
+    problem = seed_range_problem(value)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
     return value
 
 

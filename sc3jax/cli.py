@@ -820,12 +820,20 @@ _SEED_LOW = {"seed": (SEED_RANGE[0], "-2**63"), "eval_seed": (SEED_RANGE[0], "-2
              "scenario_seed": (0, "0")}  # fmt: skip
 
 
+def seed_range_problem(value: object, low: int = SEED_RANGE[0], low_text: str = "-2**63") -> str:
+    """What is wrong with `value` as a seed ("" when it is an integer in [low, 2**63 - 1]);
+    the one wording of the CLI's and the experiment scripts' seed checks."""
+    if isinstance(value, int) and low <= value <= SEED_RANGE[1]:
+        return ""
+    return f"must be an integer in [{low_text}, 2**63 - 1], got {value}"
+
+
 def _check_seeds(args: argparse.Namespace) -> None:
     for dest, (low, low_text) in _SEED_LOW.items():
         value = getattr(args, dest, None)
-        if value is not None and not low <= value <= SEED_RANGE[1]:
-            flag = "--" + dest.replace("_", "-")
-            raise ValueError(f"{flag}: must be an integer in [{low_text}, 2**63 - 1], got {value}")
+        problem = "" if value is None else seed_range_problem(value, low, low_text)
+        if problem:
+            raise ValueError(f"--{dest.replace('_', '-')}: {problem}")
 
 
 def main(argv: list[str] | None = None) -> int:
