@@ -98,8 +98,8 @@ NETWORKS = ("three_path", "tokens")
 #: README "The best learned allocator"); "tokens" the sensor-token actor (model §6.4),
 #: which transfers across K; "greedy_residual" and "mpc_residual" that actor correcting
 #: the scheme's own allocation, the latter for 100 gradient steps (mpc runs in every
-#: training cycle): at K = n = 10 it beats mpc with 3/3 seeds at 75 and 100 kHz where
-#: "best" ties it, and ties it at 200 kHz (README).
+#: training cycle): at K = n = 10 it beats mpc with 3/3 seeds at 75, 100 and 150 kHz
+#: where "best" ties it, and ties it at 200 kHz (README).
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "best": {"total_steps": 2_000_000, "num_envs": 32},
