@@ -45,9 +45,9 @@ def seed_int(text: str) -> int:
     from sc3jax.cli import seed_range_problem
 
     try:
-        value = int(text)
+        value: int | str = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(seed_range_problem(text)) from None
+        value = text  # not an integer: seed_range_problem says so
     problem = seed_range_problem(value)
     if problem:
         raise argparse.ArgumentTypeError(problem)

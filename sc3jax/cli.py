@@ -816,22 +816,22 @@ def build_parser() -> argparse.ArgumentParser:
 #: Seeds are 64-bit signed integers (jax.random.key's range); the scenario seed seeds
 #: NumPy, which takes non-negative ones.
 SEED_RANGE = (-(2**63), 2**63 - 1)
-_SEED_LOW = {"seed": (SEED_RANGE[0], "-2**63"), "eval_seed": (SEED_RANGE[0], "-2**63"),
-             "scenario_seed": (0, "0")}  # fmt: skip
+_SEED_LOW = {"seed": SEED_RANGE[0], "eval_seed": SEED_RANGE[0], "scenario_seed": 0}
 
 
-def seed_range_problem(value: object, low: int = SEED_RANGE[0], low_text: str = "-2**63") -> str:
+def seed_range_problem(value: object, low: int = SEED_RANGE[0]) -> str:
     """What is wrong with `value` as a seed ("" when it is an integer in [low, 2**63 - 1]);
     the one wording of the CLI's and the experiment scripts' seed checks."""
     if isinstance(value, int) and low <= value <= SEED_RANGE[1]:
         return ""
+    low_text = "-2**63" if low == SEED_RANGE[0] else str(low)
     return f"must be an integer in [{low_text}, 2**63 - 1], got {value}"
 
 
 def _check_seeds(args: argparse.Namespace) -> None:
-    for dest, (low, low_text) in _SEED_LOW.items():
+    for dest, low in _SEED_LOW.items():
         value = getattr(args, dest, None)
-        problem = "" if value is None else seed_range_problem(value, low, low_text)
+        problem = "" if value is None else seed_range_problem(value, low)
         if problem:
             raise ValueError(f"--{dest.replace('_', '-')}: {problem}")
 
