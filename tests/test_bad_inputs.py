@@ -467,6 +467,18 @@ CASES: list[tuple[str, str, Argv, str]] = [
         _apg("--prior", "greedy"),
         "APGConfig.prior: needs network 'tokens'",
     ),
+    (
+        "agent",
+        "apg-prior-key-without-prior",
+        _apg("--preset", "tokens", "--prior-key", "observation"),
+        "APGConfig.prior_key: needs a prior",
+    ),
+    (
+        "agent",
+        "apg-prior-key-unknown",
+        _apg("--preset", "mpc_residual", "--prior-key", "fresh"),
+        "APGConfig.prior_key: must be one of ('fixed', 'observation')",
+    ),
     # ---- grid: sweep axes
     ("grid", "no-equals", _sweep("--grid", "B_max"), "--grid: expected NAME=V1,V2"),
     ("grid", "no-name", _sweep("--grid", "=1"), "--grid: expected NAME=V1,V2"),

@@ -10,6 +10,7 @@ import pytest
 from sc3jax import agents, env, paper_scenario
 from sc3jax.agents import apg, tokens
 from sc3jax.loop.wrappers import action_to_bandwidth, shares_to_action
+from sc3jax.schemes import planning
 from sc3jax.schemes.registry import get_scheme
 
 SMALL = {"num_envs": 3, "window": 1, "hidden": 8}
@@ -118,6 +119,51 @@ def test_residual_gradient_matches_finite_differences(x64):
     np.testing.assert_allclose(float(analytic), float(numeric), rtol=1e-6)
 
 
+def test_observation_key_is_a_hash_of_the_channel(x64):
+    """`observation_key` is a function of the observed channel alone (x̂ and P do not move
+    it), in float32 and float64, and distinct channels give distinct keys whose first
+    uniform draws are uniform (Kolmogorov–Smirnov): the "observation" prior's paths are
+    fresh each cycle."""
+    from scipy import stats
+
+    for dtype in (jnp.float32, jnp.float64):
+        s = paper_scenario(num_sensors=4, B_max=20e3, dtype=dtype)
+        keys = jax.random.split(jax.random.key(0), 512)
+        states = jax.vmap(env.reset, in_axes=(0, None))(keys, s)[0]
+        obs = jax.vmap(env.observe, in_axes=(0, None))(states, s)
+        draws = jax.vmap(lambda o: jax.random.uniform(tokens.observation_key(o)))(obs)
+        moved = obs._replace(xhat=obs.xhat + 1.0, cov=2.0 * obs.cov)
+        again = jax.vmap(lambda o: jax.random.uniform(tokens.observation_key(o)))(moved)
+        np.testing.assert_array_equal(draws, again)
+        assert len(np.unique(np.asarray(draws))) == len(draws)
+        assert stats.kstest(np.asarray(draws, np.float64), "uniform").pvalue > 1e-3
+
+
+@pytest.mark.slow  # ~15 s: mpc's compilations
+def test_observation_keyed_prior_plans_on_fresh_paths():
+    """With prior_key "observation" the mpc prior is mpc keyed by `observation_key` (not
+    key 0: the shares differ) and a deterministic greedy prior is the same in both modes."""
+    s = paper_scenario(num_sensors=3, B_max=15e3)
+    obs = jax.vmap(env.observe, in_axes=(0, None))(_visited_states(s), s)
+
+    @jax.jit
+    def shares(obs):
+        return {(scheme, key_from): tokens.prior_shares(obs, s, scheme, key_from)
+                for scheme in ("greedy", "mpc") for key_from in tokens.PRIOR_KEYS}  # fmt: skip
+
+    got = shares(obs)
+    mpc = get_scheme("mpc")
+
+    def by_hand(o):
+        state = tokens.hub_state(o, s)
+        return planning.bandwidth_shares(mpc(tokens.observation_key(o), state, s))
+
+    np.testing.assert_allclose(got["mpc", "observation"], jax.jit(jax.vmap(by_hand))(obs),
+                               atol=1e-6)  # fmt: skip
+    assert float(jnp.max(jnp.abs(got["mpc", "observation"] - got["mpc", "fixed"]))) > 1e-3
+    np.testing.assert_array_equal(got["greedy", "observation"], got["greedy", "fixed"])
+
+
 def test_prior_settings_are_checked():
     """A prior needs the token network and a causal scheme; the error names the field."""
     with pytest.raises(ValueError, match=r"APGConfig.prior: needs network 'tokens'"):
@@ -126,3 +172,7 @@ def test_prior_settings_are_checked():
         apg.APGConfig(network="tokens", normalize_obs=False, prior="prescient")
     with pytest.raises(ValueError, match=r"APGConfig.prior: must be '' or a causal"):
         apg.APGConfig(network="tokens", normalize_obs=False, prior="no_such_scheme")
+    with pytest.raises(ValueError, match=r"APGConfig.prior_key: needs a prior"):
+        apg.APGConfig(network="tokens", normalize_obs=False, prior_key="observation")
+    with pytest.raises(ValueError, match=r"APGConfig.prior_key: must be one of"):
+        apg.APGConfig(network="tokens", normalize_obs=False, prior="greedy", prior_key="fresh")

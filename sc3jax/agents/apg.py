@@ -73,6 +73,7 @@ from sc3jax.agents.tokens import (
     NUM_FEATURES,
     NUM_PRIOR_FEATURES,
     PRIOR_FLOOR,
+    PRIOR_KEYS,
     dummy_tokens,
     prior_shares,
     sensor_tokens,
@@ -147,6 +148,9 @@ class APGConfig:
     # a causal scheme whose allocation the token actor corrects (residual policy, model
     # §6.4; "": none): shares softmax(log w_prior + z), the prior's at the start
     prior: str = ""
+    # the prior's planning key (PRIOR_KEYS): "fixed" key 0 every cycle (the presets'
+    # runs); "observation" fresh paths each cycle, keyed by the observed channel
+    prior_key: str = "fixed"
 
     def __post_init__(self) -> None:
         check = ConfigChecker(self)
@@ -162,6 +166,9 @@ class APGConfig:
             check.require(self.network == "tokens", "prior", "needs network 'tokens'")
             check.require(is_causal_scheme(self.prior), "prior",
                           f"must be '' or a causal registered scheme ({causal})")  # fmt: skip
+        check.choice("prior_key", PRIOR_KEYS)
+        check.require(self.prior or self.prior_key == "fixed", "prior_key",
+                      "needs a prior (it keys the prior's planner)")  # fmt: skip
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
         check.require(
             self.total_steps >= self.batch_size,
@@ -219,7 +226,7 @@ def actor_action(
     `config.prior` corrects that scheme's shares w: a = `shares_to_action`(softmax(log
     max(w, PRIOR_FLOOR) + f))."""
     if config.prior:
-        prior = prior_shares(obs, scenario, config.prior)
+        prior = prior_shares(obs, scenario, config.prior, config.prior_key)
         tokens = with_prior(sensor_tokens(obs, scenario), prior)
         correction = TokenActor(config.hidden, out_gain=0.0).apply(params, tokens)
         logits = jnp.log(jnp.maximum(prior, PRIOR_FLOOR)) + correction

@@ -36,7 +36,10 @@ A residual token policy (APG's `prior`, model §6.4) starts from a causal scheme
 allocation w (`prior_shares`, e.g. greedy's, computed from the same observation): each
 token also carries w_k (`with_prior`), and the shares are softmax(log max(w_k,
 PRIOR_FLOOR) + z_k), so the untrained network (output layer zero) allocates what the
-prior does and training learns a correction on top of it.
+prior does and training learns a correction on top of it. A sampling prior (mpc) plans
+on the paths of one fixed key every cycle, or (`PRIOR_KEYS` "observation") on those of a
+key folded from the observed channel's bits: fresh paths each cycle, as mpc draws on its
+own, while the policy stays a deterministic function of its observation.
 """
 
 from __future__ import annotations
@@ -73,6 +76,9 @@ NUM_PRIOR_FEATURES = 2
 #: Floor of a prior share in the residual policy's logits, log(max(w_k, PRIOR_FLOOR)): a
 #: sensor the prior switches off gets ~1e-4 of the budget, below every rate's onset.
 PRIOR_FLOOR = 1e-4
+#: How `prior_shares` keys its scheme: "fixed" one key every cycle; "observation" a key
+#: folded from the bits of the observed channel (`observation_key`).
+PRIOR_KEYS = ("fixed", "observation")
 
 
 class SensorTokens(NamedTuple):
@@ -188,20 +194,36 @@ def hub_state(obs: Observation, scenario: Scenario) -> EnvState:
     )
 
 
-def prior_shares(obs: Observation, scenario: Scenario, scheme: str) -> Array:
+def observation_key(obs: Observation) -> Array:
+    """A key folded from the bits of one unbatched observation's channel: each cycle's
+    fresh Rayleigh draw gives a new key, the same observation the same key."""
+    channel = jax.lax.stop_gradient(obs.channel)
+    # float64 words bitcast to pairs of uint32: the sum wraps, as a hash may
+    words = jax.lax.bitcast_convert_type(channel, jnp.uint32)
+    return jax.random.fold_in(jax.random.key(0), jnp.sum(words, dtype=jnp.uint32))
+
+
+def prior_shares(
+    obs: Observation, scenario: Scenario, scheme: str, key_from: str = "fixed"
+) -> Array:
     """The shares B_k / Σ B_i (..., K) that the registered causal `scheme` allocates at the
-    hub's state (`hub_state`), with a fixed key (a deterministic scheme such as greedy
-    ignores it) and no gradient: the base of the residual token policy (model §6.4).
+    hub's state (`hub_state`), with no gradient: the base of the residual token policy
+    (model §6.4). A deterministic scheme such as greedy ignores the key.
 
     Args:
       obs: `env.observe`'s observation (any leading batch axes).
       scenario: the unbatched scenario it was observed in.
       scheme: a causal registered scheme (e.g. "greedy").
+      key_from: `PRIOR_KEYS`: "fixed" plans with key 0 every cycle, "observation" with
+        `observation_key` (fresh sampled paths each cycle).
     """
+    if key_from not in PRIOR_KEYS:
+        raise ValueError(f"key_from: must be one of {PRIOR_KEYS}, got {key_from!r}")
     allocate = get_scheme(scheme)
 
     def one(o: Observation) -> Array:
-        B = allocate(jax.random.key(0), hub_state(o, scenario), scenario)
+        key = observation_key(o) if key_from == "observation" else jax.random.key(0)
+        B = allocate(key, hub_state(o, scenario), scenario)
         return planning.bandwidth_shares(B)
 
     fn = one
