@@ -477,7 +477,7 @@ CASES: list[tuple[str, str, Argv, str]] = [
         "agent",
         "apg-prior-key-unknown",
         _apg("--preset", "mpc_residual", "--prior-key", "fresh"),
-        "APGConfig.prior_key: must be one of ('fixed', 'observation')",
+        "APGConfig.prior_key: must be one of ('fixed', 'observation', 'scheme')",
     ),
     # ---- grid: sweep axes
     ("grid", "no-equals", _sweep("--grid", "B_max"), "--grid: expected NAME=V1,V2"),

@@ -2,6 +2,8 @@
 bandwidth split, an untrained residual actor allocates what its prior does, its gradient
 against finite differences in float64, and its settings are checked."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,6 +11,7 @@ import pytest
 
 from sc3jax import agents, env, paper_scenario
 from sc3jax.agents import apg, tokens
+from sc3jax.evaluation import evaluate
 from sc3jax.loop.wrappers import action_to_bandwidth, shares_to_action
 from sc3jax.schemes import planning
 from sc3jax.schemes.registry import get_scheme
@@ -139,29 +142,55 @@ def test_observation_key_is_a_hash_of_the_channel(x64):
         assert stats.kstest(np.asarray(draws, np.float64), "uniform").pvalue > 1e-3
 
 
-@pytest.mark.slow  # ~15 s: mpc's compilations
-def test_observation_keyed_prior_plans_on_fresh_paths():
-    """With prior_key "observation" the mpc prior is mpc keyed by `observation_key` (not
-    key 0: the shares differ) and a deterministic greedy prior is the same in both modes."""
+@pytest.mark.slow  # ~20 s: mpc's compilations
+def test_keyed_priors_plan_on_fresh_paths():
+    """The mpc prior plans with `observation_key` ("observation"), with the given cycle
+    keys ("scheme"; the observation's where none is given), not with key 0 (the shares
+    differ); a deterministic greedy prior is the same in every mode."""
     s = paper_scenario(num_sensors=3, B_max=15e3)
     obs = jax.vmap(env.observe, in_axes=(0, None))(_visited_states(s), s)
-
-    @jax.jit
-    def shares(obs):
-        return {(scheme, key_from): tokens.prior_shares(obs, s, scheme, key_from)
-                for scheme in ("greedy", "mpc") for key_from in tokens.PRIOR_KEYS}  # fmt: skip
-
-    got = shares(obs)
+    cycle_keys = jax.random.split(jax.random.key(7), 4)
     mpc = get_scheme("mpc")
 
-    def by_hand(o):
-        state = tokens.hub_state(o, s)
-        return planning.bandwidth_shares(mpc(tokens.observation_key(o), state, s))
+    @jax.jit
+    def all_shares(obs, cycle_keys):
+        got = {(scheme, key_from): tokens.prior_shares(obs, s, scheme, key_from, cycle_keys)
+               for scheme in ("greedy", "mpc") for key_from in tokens.PRIOR_KEYS}  # fmt: skip
+        got["mpc", "scheme without key"] = tokens.prior_shares(obs, s, "mpc", "scheme")
 
-    np.testing.assert_allclose(got["mpc", "observation"], jax.jit(jax.vmap(by_hand))(obs),
-                               atol=1e-6)  # fmt: skip
-    assert float(jnp.max(jnp.abs(got["mpc", "observation"] - got["mpc", "fixed"]))) > 1e-3
-    np.testing.assert_array_equal(got["greedy", "observation"], got["greedy", "fixed"])
+        def by_hand(o, key):
+            return planning.bandwidth_shares(mpc(key, tokens.hub_state(o, s), s))
+
+        by_observation = jax.vmap(lambda o: by_hand(o, tokens.observation_key(o)))(obs)
+        return got, by_observation, jax.vmap(by_hand)(obs, cycle_keys)
+
+    got, by_observation, by_cycle_key = all_shares(obs, cycle_keys)
+    np.testing.assert_allclose(got["mpc", "observation"], by_observation, atol=1e-6)
+    np.testing.assert_allclose(got["mpc", "scheme without key"], by_observation, atol=1e-6)
+    np.testing.assert_allclose(got["mpc", "scheme"], by_cycle_key, atol=1e-6)
+    for key_from in ("observation", "scheme"):
+        assert float(jnp.max(jnp.abs(got["mpc", key_from] - got["mpc", "fixed"]))) > 1e-3
+        np.testing.assert_array_equal(got["greedy", key_from], got["greedy", "fixed"])
+
+
+@pytest.mark.slow  # ~40 s: two mpc evaluations
+def test_scheme_keyed_residual_shares_mpcs_random_numbers():
+    """An untrained residual of mpc with prior_key "scheme", evaluated on mpc's key, plans
+    on mpc's own paths every cycle: its per-episode costs follow mpc's (to ~0.05 %, the
+    prior floor's and the observation's rounding of P, where a flat plan may turn), while
+    with the fixed key 0 they differ by the planning noise (~5 % at this short horizon)."""
+    s = paper_scenario(num_sensors=3, B_max=15e3, horizon=12)
+    costs = {}
+    for key_from in ("scheme", "fixed"):
+        config = dataclasses.replace(_residual_config("mpc"), prior_key=key_from)
+        state = _init_state(jax.random.key(0), s, config)
+        drl = agents.as_scheme(state, config)
+        costs[key_from] = evaluate(s, drl, jax.random.key(4), episodes=16).episode_cost
+    mpc_cost = evaluate(s, "mpc", jax.random.key(4), episodes=16).episode_cost
+    same_paths = np.abs(costs["scheme"] - mpc_cost) / mpc_cost
+    fixed_paths = np.abs(costs["fixed"] - mpc_cost) / mpc_cost
+    assert same_paths.max() < 0.02
+    assert np.median(fixed_paths) > 20 * np.median(same_paths)
 
 
 def test_prior_settings_are_checked():
@@ -174,5 +203,5 @@ def test_prior_settings_are_checked():
         apg.APGConfig(network="tokens", normalize_obs=False, prior="no_such_scheme")
     with pytest.raises(ValueError, match=r"APGConfig.prior_key: needs a prior"):
         apg.APGConfig(network="tokens", normalize_obs=False, prior_key="observation")
-    with pytest.raises(ValueError, match=r"APGConfig.prior_key: must be one of"):
+    with pytest.raises(ValueError, match=r"APGConfig.prior_key: must be one of \('fixed', "):
         apg.APGConfig(network="tokens", normalize_obs=False, prior="greedy", prior_key="fresh")

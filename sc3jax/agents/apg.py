@@ -84,6 +84,7 @@ from sc3jax.loop.reward import cost_floor
 from sc3jax.loop.scenario import Scenario
 from sc3jax.loop.wrappers import action_to_bandwidth, shares_to_action, with_auto_reset
 from sc3jax.schemes import planning
+from sc3jax.schemes.episode import scheme_key
 from sc3jax.schemes.registry import Scheme, causal_scheme_names, get_scheme, is_causal_scheme
 
 Array = jax.Array
@@ -149,7 +150,8 @@ class APGConfig:
     # §6.4; "": none): shares softmax(log w_prior + z), the prior's at the start
     prior: str = ""
     # the prior's planning key (PRIOR_KEYS): "fixed" key 0 every cycle (the presets'
-    # runs); "observation" fresh paths each cycle, keyed by the observed channel
+    # runs); fresh paths each cycle keyed by the observed channel ("observation") or by
+    # the allocator's cycle key ("scheme": mpc's own in an evaluation on the same key)
     prior_key: str = "fixed"
 
     def __post_init__(self) -> None:
@@ -219,14 +221,20 @@ def make_optimizer(config: APGConfig) -> optax.GradientTransformation:
 
 
 def actor_action(
-    params: Params, obs: Observation, stats: RunningStats, config: APGConfig, scenario: Scenario
+    params: Params,
+    obs: Observation,
+    stats: RunningStats,
+    config: APGConfig,
+    scenario: Scenario,
+    key: Array | None = None,
 ) -> Array:
     """a = tanh(f(o)) ∈ (−1, 1)^K, o normalised first when `config.normalize_obs`; the
     token network reads `sensor_tokens(o, scenario)` instead (model §6.4), and with a
     `config.prior` corrects that scheme's shares w: a = `shares_to_action`(softmax(log
-    max(w, PRIOR_FLOOR) + f))."""
+    max(w, PRIOR_FLOOR) + f)), the prior planning with `key` (obs's batch axes) where
+    `config.prior_key` is "scheme"."""
     if config.prior:
-        prior = prior_shares(obs, scenario, config.prior, config.prior_key)
+        prior = prior_shares(obs, scenario, config.prior, config.prior_key, key)
         tokens = with_prior(sensor_tokens(obs, scenario), prior)
         correction = TokenActor(config.hidden, out_gain=0.0).apply(params, tokens)
         logits = jnp.log(jnp.maximum(prior, PRIOR_FLOOR)) + correction
@@ -291,7 +299,9 @@ def differentiable_cycle(
     """
     s = scenario
     obs = observe(env_state, s)
-    B = action_to_bandwidth(actor_action(params, obs, stats, config, s), s.B_max)
+    # the prior's key as an evaluation gives it (independent of the environment's draws)
+    action = actor_action(params, obs, stats, config, s, scheme_key(key))
+    B = action_to_bandwidth(action, s.B_max)
     P_post = planning.posterior(env_state.P, env_state.xhat, env_state.h2, B, s)
     next_state, _, _, done, info = with_auto_reset(step_bandwidth)(key, env_state, B, s)
     # the environment's own P is kept only where it was reset (P₁, no gradient), so its
@@ -433,8 +443,10 @@ def distill_step(
     B = jax.vmap(teacher, in_axes=(0, 0, None))(teacher_keys, visited, scenario)
     target = planning.bandwidth_shares(B)
 
+    prior_keys = jax.vmap(scheme_key)(keys.reshape(-1))
+
     def loss(params: Params) -> Array:
-        action = actor_action(params, obs, state.obs_stats, config, scenario)
+        action = actor_action(params, obs, state.obs_stats, config, scenario, prior_keys)
         shares = action_to_bandwidth(action, 1.0)
         return jnp.mean(jnp.sum((shares - target) ** 2, axis=-1))
 
@@ -497,13 +509,15 @@ def policy_action(
     obs: Observation,
     config: APGConfig,
     scenario: Scenario | None = None,
+    key: Array | None = None,
 ) -> Array:
     """The deterministic action tanh(f(o)) ∈ (−1, 1)^K (model §3.6 `drl`); the token
-    network needs the `scenario` it allocates in (any number of sensors)."""
+    network needs the `scenario` it allocates in (any number of sensors); `key` is the
+    cycle's scheme key, which a prior with prior_key "scheme" plans with."""
     params, stats = policy
     if config.network == "tokens" and scenario is None:
         raise ValueError("policy_action: the token network reads the scenario; pass scenario=")
-    return actor_action(params, obs, stats, config, scenario)
+    return actor_action(params, obs, stats, config, scenario, key)
 
 
 #: `train(key, scenario) -> (TrainState, metrics)`: `num_updates` gradient steps as one
@@ -528,5 +542,6 @@ AGENT = register_agent(
         traceable=TRACEABLE,
         default_preset="best",
         reads_scenario=lambda config: config.network == "tokens",
+        reads_key=lambda config: bool(config.prior) and config.prior_key == "scheme",
     )
 )

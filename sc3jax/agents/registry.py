@@ -56,6 +56,8 @@ class AgentSpec:
         ("" for the config's defaults).
       reads_scenario: config -> whether the actor also reads the scenario it allocates
         in (the sensor-token network, model §6.4, which serves any number of sensors).
+      reads_key: config -> whether the actor also takes the cycle's scheme key (keyword
+        `key`; APG's residual prior with prior_key "scheme"), None where it has none.
     """
 
     name: str
@@ -72,13 +74,24 @@ class AgentSpec:
     default_preset: str = ""
     start_state: Callable[[Array, Scenario, Any], Any] | None = None
     reads_scenario: Callable[[Any], bool] = lambda config: False  # noqa: E731
+    reads_key: Callable[[Any], bool] = lambda config: False  # noqa: E731
 
-    def act(self, params: Any, obs: Observation, config: Any, scenario: Scenario | None) -> Array:
-        """`policy_action`, given the scenario where the actor reads it."""
+    def act(
+        self,
+        params: Any,
+        obs: Observation,
+        config: Any,
+        scenario: Scenario | None,
+        key: Array | None = None,
+    ) -> Array:
+        """`policy_action`, given the scenario and the cycle's key where the actor reads
+        them (the key may be None: `make_actor`'s actor has none)."""
         if not self.reads_scenario(config):
             return self.policy_action(params, obs, config)
         if scenario is None:
             raise ValueError(f"{self.name}: this actor reads the scenario; pass scenario=")
+        if self.reads_key(config):
+            return self.policy_action(params, obs, config, scenario, key=key)
         return self.policy_action(params, obs, config, scenario)
 
     def first_state(self, key: Array, scenario: Scenario, config: Any) -> Any:
@@ -246,8 +259,12 @@ class AgentPolicy:
 
     def __call__(self, params: Any) -> Scheme:
         spec = spec_of(self.config)
-        actor = lambda obs, scenario: spec.act(params, obs, self.config, scenario)  # noqa: E731
-        return actor_scheme(actor, spec.action_type(self.config), reads_scenario=True)
+
+        def actor(obs: Observation, scenario: Scenario, key: Array) -> Array:
+            return spec.act(params, obs, self.config, scenario, key)
+
+        return actor_scheme(actor, spec.action_type(self.config), reads_scenario=True,
+                            reads_key=True)  # fmt: skip
 
 
 def as_scheme(state: Any, config: Any, name: str = "drl") -> BoundScheme:

@@ -37,9 +37,9 @@ allocation w (`prior_shares`, e.g. greedy's, computed from the same observation)
 token also carries w_k (`with_prior`), and the shares are softmax(log max(w_k,
 PRIOR_FLOOR) + z_k), so the untrained network (output layer zero) allocates what the
 prior does and training learns a correction on top of it. A sampling prior (mpc) plans
-on the paths of one fixed key every cycle, or (`PRIOR_KEYS` "observation") on those of a
-key folded from the observed channel's bits: fresh paths each cycle, as mpc draws on its
-own, while the policy stays a deterministic function of its observation.
+on the paths of one fixed key every cycle, or on fresh paths each cycle, as mpc draws on
+its own (`PRIOR_KEYS`): those of a key folded from the observed channel's bits (the policy
+stays a deterministic function of its observation) or of the allocator's own cycle key.
 """
 
 from __future__ import annotations
@@ -77,8 +77,10 @@ NUM_PRIOR_FEATURES = 2
 #: sensor the prior switches off gets ~1e-4 of the budget, below every rate's onset.
 PRIOR_FLOOR = 1e-4
 #: How `prior_shares` keys its scheme: "fixed" one key every cycle; "observation" a key
-#: folded from the bits of the observed channel (`observation_key`).
-PRIOR_KEYS = ("fixed", "observation")
+#: folded from the bits of the observed channel (`observation_key`); "scheme" the key the
+#: allocator is given each cycle (`episode.scheme_key`, the one mpc gets in an evaluation
+#: on the same key: common random numbers), the observation's where none is given.
+PRIOR_KEYS = ("fixed", "observation", "scheme")
 
 
 class SensorTokens(NamedTuple):
@@ -204,7 +206,11 @@ def observation_key(obs: Observation) -> Array:
 
 
 def prior_shares(
-    obs: Observation, scenario: Scenario, scheme: str, key_from: str = "fixed"
+    obs: Observation,
+    scenario: Scenario,
+    scheme: str,
+    key_from: str = "fixed",
+    key: Array | None = None,
 ) -> Array:
     """The shares B_k / Σ B_i (..., K) that the registered causal `scheme` allocates at the
     hub's state (`hub_state`), with no gradient: the base of the residual token policy
@@ -214,22 +220,30 @@ def prior_shares(
       obs: `env.observe`'s observation (any leading batch axes).
       scenario: the unbatched scenario it was observed in.
       scheme: a causal registered scheme (e.g. "greedy").
-      key_from: `PRIOR_KEYS`: "fixed" plans with key 0 every cycle, "observation" with
-        `observation_key` (fresh sampled paths each cycle).
+      key_from: `PRIOR_KEYS`: "fixed" plans with key 0 every cycle; "observation" with
+        `observation_key`; "scheme" with `key`, the allocator's own key of the cycle
+        (`observation_key` where none is given).
+      key: with "scheme", the cycle's key (obs's leading batch axes), or None.
     """
     if key_from not in PRIOR_KEYS:
         raise ValueError(f"key_from: must be one of {PRIOR_KEYS}, got {key_from!r}")
     allocate = get_scheme(scheme)
 
-    def one(o: Observation) -> Array:
-        key = observation_key(o) if key_from == "observation" else jax.random.key(0)
-        B = allocate(key, hub_state(o, scenario), scenario)
+    def one(o: Observation, given: Array | None = None) -> Array:
+        if key_from == "fixed":
+            planning_key = jax.random.key(0)
+        elif key_from == "scheme" and given is not None:
+            planning_key = given
+        else:
+            planning_key = observation_key(o)
+        B = allocate(planning_key, hub_state(o, scenario), scenario)
         return planning.bandwidth_shares(B)
 
     fn = one
     for _ in range(obs.channel.ndim - 1):
         fn = jax.vmap(fn)
-    return jax.lax.stop_gradient(fn(obs))
+    uses_key = key_from == "scheme" and key is not None
+    return jax.lax.stop_gradient(fn(obs, key) if uses_key else fn(obs))
 
 
 def with_prior(tokens: SensorTokens, shares: Array) -> SensorTokens:

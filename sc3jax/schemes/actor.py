@@ -15,7 +15,10 @@ Array = jax.Array
 
 
 def actor_scheme(
-    actor: Callable[..., Array], action: str = "allocation", reads_scenario: bool = False
+    actor: Callable[..., Array],
+    action: str = "allocation",
+    reads_scenario: bool = False,
+    reads_key: bool = False,
 ) -> Scheme:
     """The scheme B = action_map(actor(o_t), B_max) of an actor on the hub's observation.
 
@@ -25,15 +28,20 @@ def actor_scheme(
       action: the actor's action type, a key of `sc3jax.loop.wrappers.ACTION_MAPS`
         ("allocation": eq. B_k; "scheduling": equal split over the scheduled sensors).
       reads_scenario: whether `actor` takes the scenario as its second argument.
+      reads_key: whether `actor` takes the cycle's scheme key as its third (with
+        `reads_scenario`): a residual actor whose prior samples (model §6.4).
 
     Returns:
-      scheme(key, state, scenario) -> B (K,); the key is unused.
+      scheme(key, state, scenario) -> B (K,); the key goes to the actor where it reads it.
     """
     action_map = get_action_map(action)
 
     def scheme(key: Array, state: EnvState, scenario: Scenario) -> Array:
         obs = observe(state, scenario)
-        action = actor(obs, scenario) if reads_scenario else actor(obs)
+        if reads_key:
+            action = actor(obs, scenario, key)
+        else:
+            action = actor(obs, scenario) if reads_scenario else actor(obs)
         return action_map(action, scenario.B_max)
 
     return scheme
