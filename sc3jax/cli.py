@@ -627,7 +627,8 @@ def _add_agent_args(p: argparse.ArgumentParser) -> None:
                         "exactly, tuned = + expected-cost reward, reward scale 0.1, "
                         "observation normalisation; sac/td3: sb3, tuned; apg: default, "
                         "tokens = the sensor-token actor, greedy_residual / "
-                        "mpc_residual = tokens correcting greedy's / mpc's allocation) "
+                        "mpc_residual = tokens correcting greedy's / mpc's allocation, "
+                        "mpc_residual_keyed = mpc's planned on the cycle's key) "
                         "(default: the agent's own: ppo, sac, td3 tuned; apg default)")  # fmt: skip
     group = p.add_argument_group("agent settings (each applies to the agents named)")
     owners: dict[str, list[tuple[str, Any]]] = {}

@@ -101,7 +101,9 @@ NETWORKS = ("three_path", "tokens")
 #: which transfers across K; "greedy_residual" and "mpc_residual" that actor correcting
 #: the scheme's own allocation, the latter for 100 gradient steps (mpc runs in every
 #: training cycle): at K = n = 10 it beats mpc with 3/3 seeds at 75, 100 and 150 kHz
-#: where "best" ties it, and ties it at 200 kHz (README).
+#: where "best" ties it, and ties it at 200 kHz; "mpc_residual_keyed" plans its prior on
+#: the cycle's scheme key (fresh paths, mpc's own in an evaluation) at learning rate
+#: 3e-3, and beats mpc there (README).
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "best": {"total_steps": 2_000_000, "num_envs": 32},
@@ -111,6 +113,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         "network": "tokens",
         "normalize_obs": False,
         "prior": "mpc",
+        "total_steps": 51_200,
+        "num_envs": 32,
+    },
+    "mpc_residual_keyed": {
+        "network": "tokens",
+        "normalize_obs": False,
+        "prior": "mpc",
+        "prior_key": "scheme",
+        "learning_rate": 3e-3,
         "total_steps": 51_200,
         "num_envs": 32,
     },
