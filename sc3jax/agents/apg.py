@@ -160,8 +160,8 @@ class APGConfig:
     # a causal scheme whose allocation the token actor corrects (residual policy, model
     # §6.4; "": none): shares softmax(log w_prior + z), the prior's at the start
     prior: str = ""
-    # the prior's planning key (PRIOR_KEYS): "fixed" key 0 every cycle (the presets'
-    # runs); fresh paths each cycle keyed by the observed channel ("observation") or by
+    # the prior's planning key (PRIOR_KEYS): "fixed" key 0 every cycle (preset
+    # mpc_residual); fresh paths each cycle keyed by the observed channel ("observation") or by
     # the allocator's cycle key ("scheme": mpc's own in an evaluation on the same key)
     prior_key: str = "fixed"
 

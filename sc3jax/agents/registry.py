@@ -57,7 +57,7 @@ class AgentSpec:
       reads_scenario: config -> whether the actor also reads the scenario it allocates
         in (the sensor-token network, model §6.4, which serves any number of sensors).
       reads_key: config -> whether the actor also takes the cycle's scheme key (keyword
-        `key`; APG's residual prior with prior_key "scheme"), None where it has none.
+        `key`, None where the caller has none; APG's prior with prior_key "scheme").
     """
 
     name: str
