@@ -275,12 +275,16 @@ def _plot_learning_curve(
     plt.close(fig)
 
 
-def _agent_config(args: argparse.Namespace) -> Any:
+def _agent_config(args: argparse.Namespace, scenario: Any = None) -> Any:
     """The config of agent `--algo`: its defaults, `--preset`, then every given field flag.
 
+    --preset left out is filled in with `AgentSpec.default_preset_for(scenario)`: APG's
+    depends on the number of sensors (without a scenario, the agent's `default_preset`).
     A flag that is no field of that agent's config is an error naming the flag."""
     _resolve_agent(args)
     spec = agents.get_agent(args.algo)
+    if args.preset is None:
+        args.preset = spec.default_preset_for(scenario)
     fields = {f.name for f in dataclasses.fields(spec.config_type)}
     given = {k[len(_FIELD_DEST):]: v for k, v in vars(args).items()
              if k.startswith(_FIELD_DEST) and v is not None}  # fmt: skip
@@ -302,14 +306,10 @@ TRAIN_OUTPUTS = ("checkpoints", "tensorboard", "wandb", "best", "best.new", "bes
 
 
 def _resolve_agent(args: argparse.Namespace) -> None:
-    """Fill in --algo and --preset where they were left out (`agents.default_agent_for`,
-    the agent's `default_preset`)."""
-    if not hasattr(args, "algo"):
-        return
-    if args.algo is None:
+    """Fill in --algo where it was left out (`agents.default_agent_for`; --preset waits
+    for the scenario, `_agent_config`)."""
+    if hasattr(args, "algo") and args.algo is None:
         args.algo = agents.default_agent_for(args.preset)
-    if args.preset is None:
-        args.preset = agents.get_agent(args.algo).default_preset
 
 
 #: The agent and preset a train run whose run.json names neither was trained with (the
@@ -401,8 +401,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         get_scheme(name)
     if args.seeds < 1:
         raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
-    config = _agent_config(args)
     scenario = _scenario(args)
+    config = _agent_config(args, scenario)
     check_episodes(args.episodes, scenario)
     plan = _segment_plan(args)
     seed_names = [f"drl_seed{i}" for i in range(args.seeds)]
@@ -533,7 +533,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                       overrides={**spec.get("overrides", {}), **overrides},
                       base_file=args.scenario)  # fmt: skip
     schemes = list(spec.get("schemes", _scheme_list(args.schemes)))
-    config = _agent_config(args) if "drl" in schemes else None
+    # one agent config for the whole sweep (it compiles once): the grid's first point's
+    config = _agent_config(args, grid.scenario(grid.points()[0])) if "drl" in schemes else None
     _check_agent_axes(grid, config)
     drl = sweep.drl_runner(config, seeds=args.seeds, episodes=args.episodes,
                            train_seed=args.seed) if config else None  # fmt: skip
@@ -629,7 +630,8 @@ def _add_agent_args(p: argparse.ArgumentParser) -> None:
                         "tokens = the sensor-token actor, greedy_residual / "
                         "mpc_residual = tokens correcting greedy's / mpc's allocation, "
                         "mpc_residual_keyed = mpc's planned on the cycle's key) "
-                        "(default: the agent's own: ppo, sac, td3 tuned; apg default)")  # fmt: skip
+                        "(default: the agent's own: ppo, sac, td3 tuned; apg best, from "
+                        f"{agents.apg.MANY_SENSORS} sensors on mpc_residual_keyed)")  # fmt: skip
     group = p.add_argument_group("agent settings (each applies to the agents named)")
     owners: dict[str, list[tuple[str, Any]]] = {}
     for spec in agents.AGENTS.values():

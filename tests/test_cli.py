@@ -12,16 +12,17 @@ import pytest
 
 from sc3jax import agents, schemes
 from sc3jax.cli import (
+    _agent_config,
     _fresh_run_dir,
     _list,
     _parse_grid,
-    _resolve_agent,
     _resumed_args,
     _scheme_list,
     build_parser,
     main,
 )
 from sc3jax.evaluation import RESULT_KEYS
+from sc3jax.loop.scenario import paper_scenario
 
 
 def test_cli_writes_results_with_config_and_scenario(tmp_path, capsys):
@@ -119,8 +120,6 @@ def test_bad_field_value_and_preset_exit_2(tmp_path, capsys):
 
 
 def test_agent_flags_build_the_config():
-    from sc3jax.cli import _agent_config
-
     parser = build_parser()
     args = parser.parse_args(["train", "--algo", "td3", "--policy-delay", "3",
                               "--learning-rate", "5e-4", "--preset", "tuned"])  # fmt: skip
@@ -129,6 +128,18 @@ def test_agent_flags_build_the_config():
     assert (config.policy_delay, config.learning_rate, config.reward) == (3, 5e-4, "expected")
     default = _agent_config(parser.parse_args(["train"]))  # apg, preset best
     assert default == agents.make_config("apg", "best") != agents.APGConfig()
+    # the preset measured best for the scenario: the network below 10 sensors, the
+    # scheme-keyed correction of mpc from there on; a named preset or agent wins
+    few, many = paper_scenario(), paper_scenario(system="k10")
+    assert few.num_sensors < agents.apg.MANY_SENSORS <= many.num_sensors
+    assert _agent_config(parser.parse_args(["train"]), few) == default
+    keyed = _agent_config(parser.parse_args(["train"]), many)
+    assert keyed == agents.make_config("apg", "mpc_residual_keyed")
+    assert (keyed.prior, keyed.prior_key) == ("mpc", "scheme")
+    named = _agent_config(parser.parse_args(["train", "--preset", "best"]), many)
+    assert named == default
+    ppo_many = _agent_config(parser.parse_args(["train", "--algo", "ppo"]), many)
+    assert ppo_many == agents.make_config("ppo", "tuned")
     assert default.total_steps > agents.APGConfig().total_steps
     shorter = _agent_config(parser.parse_args(["train", "--total-steps", "4096"]))
     assert shorter == dataclasses.replace(default, total_steps=4096)  # a flag beats the preset
@@ -148,8 +159,6 @@ def test_agent_flags_build_the_config():
 def test_sac_ent_coef_auto_flag():
     """A flag shared by agents whose fields differ in type (--ent-coef: PPO's float, SAC's
     "auto") takes a number or a word; the chosen agent's config checks it."""
-    from sc3jax.cli import _agent_config
-
     args = build_parser().parse_args(["train", "--algo", "sac", "--ent-coef", "auto"])
     assert _agent_config(args).ent_coef == "auto"
     args = build_parser().parse_args(["train", "--algo", "sac", "--ent-coef", "0.2"])
@@ -255,7 +264,7 @@ def test_run_file_names_the_agent_so_resume_survives_a_change_of_defaults(tmp_pa
     argv = ["train", "--out", str(tmp_path / "new")]
     args = build_parser().parse_args(argv)
     args.argv = argv
-    _resolve_agent(args)
+    _agent_config(args, paper_scenario())
     saved = json.loads((_fresh_run_dir(args) / "run.json").read_text())["argv"]
     assert saved[-4:] == ["--algo", "apg", "--preset", "best"]
     old = tmp_path / "old"

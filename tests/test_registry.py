@@ -110,8 +110,14 @@ def test_default_agent_and_presets():
     assert agents.default_agent_for(None) == agents.DEFAULT_AGENT == "apg"
     assert agents.default_agent_for("paper") == "ppo"
     assert agents.default_agent_for("sb3") == "sac"
+    few, many = paper_scenario(), paper_scenario(num_sensors=agents.apg.MANY_SENSORS)
     for spec in agents.AGENTS.values():
         assert spec.default_preset in spec.presets
+        assert spec.default_preset_for(None) == spec.default_preset
+        assert {spec.default_preset_for(few), spec.default_preset_for(many)} <= set(spec.presets)
+    apg = agents.get_agent("apg")
+    assert apg.default_preset_for(few) == apg.default_preset == "best"
+    assert apg.default_preset_for(many) == "mpc_residual_keyed"
     with pytest.raises(ValueError, match="no agent has preset 'fast'"):
         agents.default_agent_for("fast")
 

@@ -94,16 +94,17 @@ Params = Any
 #: sensor-token network (`networks.TokenActor`, any K; its features are scaled by
 #: construction, so it takes no observation normalisation).
 NETWORKS = ("three_path", "tokens")
-#: Named configurations: "default" is the class defaults; "best" (`sc3jax train`'s agent)
-#: the same trainer for 3906 gradient steps of 32 environments (2e6 env steps, five times
-#: the defaults'), which beats mpc with 3/3 seeds where 4e5 tied it (100 kHz, T = 2 ms;
-#: README "The best learned allocator"); "tokens" the sensor-token actor (model §6.4),
-#: which transfers across K; "greedy_residual" and "mpc_residual" that actor correcting
-#: the scheme's own allocation, the latter for 100 gradient steps (mpc runs in every
-#: training cycle): at K = n = 10 it beats mpc with 3/3 seeds at 75, 100 and 150 kHz
-#: where "best" ties it, and ties it at 200 kHz; "mpc_residual_keyed" plans its prior on
-#: the cycle's scheme key (fresh paths, mpc's own in an evaluation) at learning rate
-#: 3e-3, and beats mpc there (README).
+#: Named configurations: "default" is the class defaults; "best" (`sc3jax train`'s agent
+#: below `MANY_SENSORS` sensors) the same trainer for 3906 gradient steps of 32
+#: environments (2e6 env steps, five times the defaults'), which beats mpc with 3/3 seeds
+#: where 4e5 tied it (100 kHz, T = 2 ms; README "The best learned allocator"); "tokens"
+#: the sensor-token actor (model §6.4), which transfers across K; "greedy_residual" and
+#: "mpc_residual" that actor correcting the scheme's own allocation, the latter for 100
+#: gradient steps (mpc runs in every training cycle): at K = n = 10 it beats mpc with 3/3
+#: seeds at 75, 100 and 150 kHz where "best" ties it, and ties it at 200 kHz;
+#: "mpc_residual_keyed" (`sc3jax train`'s agent from `MANY_SENSORS` sensors on) plans
+#: its prior on the cycle's scheme key (fresh paths, mpc's own in an evaluation) at
+#: learning rate 3e-3, and beats mpc at 200 kHz too (README).
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "best": {"total_steps": 2_000_000, "num_envs": 32},
@@ -126,6 +127,26 @@ PRESETS: dict[str, dict[str, Any]] = {
         "num_envs": 32,
     },
 }
+#: From this many sensors on, `sc3jax train` trains "mpc_residual_keyed" by default:
+#: at K = n = 10 the network alone ("best") ties mpc, the correction of mpc beats it
+#: (README "The best learned allocator"). Its training plans with mpc in every cycle,
+#: so it takes longer, and more so the more sensors mpc plans for.
+MANY_SENSORS = 10
+
+
+def measured_best_preset(scenario: Scenario) -> str:
+    """The preset `sc3jax train` trains when none is named (`AgentSpec.preset_for`).
+
+    Args:
+      scenario: the scenario it trains in.
+
+    Returns:
+      "best" below `MANY_SENSORS` sensors, where it beats greedy and mpc at every
+      paper point measured (K = 3); "mpc_residual_keyed" from there on (measured at
+      K = n = 10)."""
+    return "mpc_residual_keyed" if scenario.num_sensors >= MANY_SENSORS else "best"
+
+
 #: The float fields `train_many` can trace (arithmetic only).
 TRACEABLE = ("learning_rate", "max_grad_norm")
 #: Consecutive non-finite gradients `optax.apply_if_finite` skips before it applies one.
@@ -552,6 +573,7 @@ AGENT = register_agent(
         policy_action=policy_action,
         traceable=TRACEABLE,
         default_preset="best",
+        preset_for=measured_best_preset,
         reads_scenario=lambda config: config.network == "tokens",
         reads_key=lambda config: bool(config.prior) and config.prior_key == "scheme",
     )

@@ -54,6 +54,9 @@ class AgentSpec:
         `hyperparameters`): used only in arithmetic, never in Python control flow.
       default_preset: the preset `sc3jax train --algo NAME` uses when none is given
         ("" for the config's defaults).
+      preset_for: scenario -> the preset measured best there, which `sc3jax train`
+        uses instead of `default_preset` when none is given (None: `default_preset`
+        for every scenario).
       reads_scenario: config -> whether the actor also reads the scenario it allocates
         in (the sensor-token network, model §6.4, which serves any number of sensors).
       reads_key: config -> whether the actor also takes the cycle's scheme key (keyword
@@ -72,9 +75,17 @@ class AgentSpec:
     action_type: Callable[[Any], str] = lambda config: "allocation"  # noqa: E731
     traceable: tuple[str, ...] = ()
     default_preset: str = ""
+    preset_for: Callable[[Scenario], str] | None = None
     start_state: Callable[[Array, Scenario, Any], Any] | None = None
     reads_scenario: Callable[[Any], bool] = lambda config: False  # noqa: E731
     reads_key: Callable[[Any], bool] = lambda config: False  # noqa: E731
+
+    def default_preset_for(self, scenario: Scenario | None) -> str:
+        """The preset to use when none is named: `preset_for(scenario)` where the agent
+        has one and the scenario is known, else `default_preset`."""
+        if self.preset_for is None or scenario is None:
+            return self.default_preset
+        return self.preset_for(scenario)
 
     def act(
         self,
