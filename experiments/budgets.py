@@ -39,9 +39,11 @@ def ppo_config(quick: bool, preset: str = "tuned", **fields: Any) -> ppo.PPOConf
 
 
 def apg_config(quick: bool) -> apg.APGConfig:
-    """The `apg` agent of the cost figures (model §6.3): `sc3jax train`'s, preset "best"
-    (2e6 env steps of 32 environments; figures stored before it have 4e5 or 4e6 steps of
-    64, their JSON says), or 4 gradient steps of 8 environments × 16 cycles with --quick."""
+    """The `apg` agent of the cost figures (model §6.3): preset "best", `sc3jax train`'s
+    below `apg.MANY_SENSORS` sensors (2e6 env steps of 32 environments; figures stored
+    before it have 4e5 or 4e6 steps of 64, their JSON says), or 4 gradient steps of 8
+    environments × 16 cycles with --quick. The K = 10 figure keeps it too: the residual
+    preset `sc3jax train` picks there plans with mpc in every training cycle (README)."""
     if quick:
         return apg.APGConfig(total_steps=512, num_envs=8)
     return apg.APGConfig(**apg.PRESETS["best"])
