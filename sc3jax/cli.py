@@ -631,7 +631,7 @@ def _add_agent_args(p: argparse.ArgumentParser) -> None:
                         "mpc_residual = tokens correcting greedy's / mpc's allocation, "
                         "mpc_residual_keyed = mpc's planned on the cycle's key) "
                         "(default: the agent's own: ppo, sac, td3 tuned; apg best, from "
-                        f"{agents.apg.MANY_SENSORS} sensors on mpc_residual_keyed)")  # fmt: skip
+                        f"{agents.apg.MANY_SENSORS} sensors on mpc_residual)")  # fmt: skip
     group = p.add_argument_group("agent settings (each applies to the agents named)")
     owners: dict[str, list[tuple[str, Any]]] = {}
     for spec in agents.AGENTS.values():

@@ -129,13 +129,13 @@ def test_agent_flags_build_the_config():
     default = _agent_config(parser.parse_args(["train"]))  # apg, preset best
     assert default == agents.make_config("apg", "best") != agents.APGConfig()
     # the preset measured best for the scenario: the network below 10 sensors, the
-    # scheme-keyed correction of mpc from there on; a named preset or agent wins
+    # correction of mpc from there on; a named preset or agent wins
     few, many = paper_scenario(), paper_scenario(system="k10")
     assert few.num_sensors < agents.apg.MANY_SENSORS <= many.num_sensors
     assert _agent_config(parser.parse_args(["train"]), few) == default
-    keyed = _agent_config(parser.parse_args(["train"]), many)
-    assert keyed == agents.make_config("apg", "mpc_residual_keyed")
-    assert (keyed.prior, keyed.prior_key) == ("mpc", "scheme")
+    residual = _agent_config(parser.parse_args(["train"]), many)
+    assert residual == agents.make_config("apg", "mpc_residual")
+    assert (residual.network, residual.prior) == ("tokens", "mpc")
     named = _agent_config(parser.parse_args(["train", "--preset", "best"]), many)
     assert named == default
     ppo_many = _agent_config(parser.parse_args(["train", "--algo", "ppo"]), many)

@@ -101,10 +101,10 @@ NETWORKS = ("three_path", "tokens")
 #: the sensor-token actor (model §6.4), which transfers across K; "greedy_residual" and
 #: "mpc_residual" that actor correcting the scheme's own allocation, the latter for 100
 #: gradient steps (mpc runs in every training cycle): at K = n = 10 it beats mpc with 3/3
-#: seeds at 75, 100 and 150 kHz where "best" ties it, and ties it at 200 kHz;
-#: "mpc_residual_keyed" (`sc3jax train`'s agent from `MANY_SENSORS` sensors on) plans
+#: seeds at 75, 100 and 150 kHz where "best" ties it, and ties it at 200 kHz (it is
+#: `sc3jax train`'s agent from `MANY_SENSORS` sensors on); "mpc_residual_keyed" plans
 #: its prior on the cycle's scheme key (fresh paths, mpc's own in an evaluation) at
-#: learning rate 3e-3, and beats mpc at 200 kHz too (README).
+#: learning rate 3e-3: it beats mpc at 200 kHz, 3/3, and at 150 kHz for 1 of 3 (README).
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "best": {"total_steps": 2_000_000, "num_envs": 32},
@@ -127,10 +127,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "num_envs": 32,
     },
 }
-#: From this many sensors on, `sc3jax train` trains "mpc_residual_keyed" by default:
-#: at K = n = 10 the network alone ("best") ties mpc, the correction of mpc beats it
-#: (README "The best learned allocator"). Its training plans with mpc in every cycle,
-#: so it takes longer, and more so the more sensors mpc plans for.
+#: From this many sensors on, `sc3jax train` trains "mpc_residual" by default: at
+#: K = n = 10 the network alone ("best") ties mpc, the correction of mpc beats it with
+#: 3/3 seeds at 75, 100 and 150 kHz (README "The best learned allocator"). Its training
+#: plans with mpc in every cycle, so it takes longer, the more so the more sensors.
 MANY_SENSORS = 10
 
 
@@ -142,9 +142,10 @@ def measured_best_preset(scenario: Scenario) -> str:
 
     Returns:
       "best" below `MANY_SENSORS` sensors, where it beats greedy and mpc at every
-      paper point measured (K = 3); "mpc_residual_keyed" from there on (measured at
-      K = n = 10)."""
-    return "mpc_residual_keyed" if scenario.num_sensors >= MANY_SENSORS else "best"
+      paper point measured (K = 3); "mpc_residual" from there on (measured at
+      K = n = 10: it ties mpc at 200 kHz, where "mpc_residual_keyed" beats it, but
+      that preset ties it for 2 of 3 seeds at 150 kHz)."""
+    return "mpc_residual" if scenario.num_sensors >= MANY_SENSORS else "best"
 
 
 #: The float fields `train_many` can trace (arithmetic only).
