@@ -105,27 +105,15 @@ NETWORKS = ("three_path", "tokens")
 #: `sc3jax train`'s agent from `MANY_SENSORS` sensors on); "mpc_residual_keyed" plans
 #: its prior on the cycle's scheme key (fresh paths, mpc's own in an evaluation) at
 #: learning rate 3e-3: it beats mpc at 200 kHz, 3/3, and at 150 kHz for 1 of 3 (README).
+_TOKENS = {"network": "tokens", "normalize_obs": False}
+_MPC_RESIDUAL = {**_TOKENS, "prior": "mpc", "total_steps": 51_200, "num_envs": 32}
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "best": {"total_steps": 2_000_000, "num_envs": 32},
-    "tokens": {"network": "tokens", "normalize_obs": False},
-    "greedy_residual": {"network": "tokens", "normalize_obs": False, "prior": "greedy"},
-    "mpc_residual": {
-        "network": "tokens",
-        "normalize_obs": False,
-        "prior": "mpc",
-        "total_steps": 51_200,
-        "num_envs": 32,
-    },
-    "mpc_residual_keyed": {
-        "network": "tokens",
-        "normalize_obs": False,
-        "prior": "mpc",
-        "prior_key": "scheme",
-        "learning_rate": 3e-3,
-        "total_steps": 51_200,
-        "num_envs": 32,
-    },
+    "tokens": _TOKENS,
+    "greedy_residual": {**_TOKENS, "prior": "greedy"},
+    "mpc_residual": _MPC_RESIDUAL,
+    "mpc_residual_keyed": {**_MPC_RESIDUAL, "prior_key": "scheme", "learning_rate": 3e-3},
 }
 #: From this many sensors on, `sc3jax train` trains "mpc_residual" by default: at
 #: K = n = 10 the network alone ("best") ties mpc, the correction of mpc beats it with
