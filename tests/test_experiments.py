@@ -39,7 +39,7 @@ MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGUR
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
            "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
            "transfer", "profile_floor", "bench_evaluate", "best_learned",
-           "apg_ablation", "bench_batch_of_one", "planner_sizing")  # fmt: skip
+           "apg_ablation", "bench_batch_of_one", "planner_sizing", "prior_floor")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -462,6 +462,20 @@ def test_planner_sizing_pairs_every_spec_with_the_versus_scheme(tmp_path):
     assert saved["budget"]["system"] == "k10" and saved["budget"]["versus"] == "equal"
 
 
+@pytest.mark.slow  # ~20 s: greedy's episodes compiled with the floored splits
+def test_prior_floor_costs_scale_with_the_floor(tmp_path):
+    """Along greedy's episodes at 20 kHz (sensors switched off), the floored split costs
+    more than greedy's bandwidths, and a floor 1000 times smaller costs ≥ 100 times less."""
+    rows = importlib.import_module("experiments.prior_floor").main(
+        ["--system", "paper", "--b-max", "20e3", "--prior", "greedy", "--episodes", "2",
+         "--floors", "1e-4", "1e-7", "--out", str(tmp_path)]
+    )["rows"]  # fmt: skip
+    assert [r["floor"] for r in rows] == [1e-4, 1e-7] and rows[0]["switched_off_per_cycle"] > 0
+    assert rows[0]["diff_mean"] > 0 and abs(rows[1]["diff_mean"]) < rows[0]["diff_mean"] / 100
+    saved = json.loads((tmp_path / "prior_floor.json").read_text())
+    assert saved["budget"]["prior"] == "greedy" and saved["rows"] == rows
+
+
 @pytest.mark.slow  # two interpreters, each compiling an evaluation
 def test_bench_evaluate_runs_on_one_device_and_on_two(tmp_path):
     payload = importlib.import_module("experiments.bench_evaluate").main(
@@ -586,6 +600,10 @@ def test_cached_references_are_read_back_and_a_tampered_file_recomputed(tmp_path
      ("planner_sizing", ["--specs", "mpc:H=99"], "--specs"),
      ("planner_sizing", ["--episodes", "1"], "--episodes"),
      ("planner_sizing", ["--system", "k10", "--b-max", "1e60"], "--b-max"),
+     ("prior_floor", ["--prior", "prescient"], "--prior"),
+     ("prior_floor", ["--floors", "1e-4", "0"], "--floors"),
+     ("prior_floor", ["--floors", "1e-50"], "--floors"),  # 0 in float32
+     ("prior_floor", ["--episodes", "1"], "--episodes"),
      ("bench_batch_of_one", ["--variant", '{"hiden": 8}'], """--variant '{"hiden": 8}'""")],
 )  # fmt: skip
 def test_scripts_refuse_bad_flags(capsys, script, argv, flag):

@@ -32,6 +32,23 @@ def test_shares_to_action_inverts_the_bandwidth_split():
     np.testing.assert_allclose(action_to_bandwidth(action, 40e3), shares * 40e3, atol=1e-2)
 
 
+@pytest.mark.parametrize("floor", [1e-4, 1e-7])
+def test_prior_floor_is_what_a_switched_off_sensor_gets(floor):
+    """With a zero correction, eq. B_k of the residual shares in float32 gives a sensor the
+    prior switches off floor·B_max to 15 % (the action's float32 spacing near −1, ~6e-8,
+    is a tenth of a 1e-7 floor), and every other sensor its prior's bandwidth to K·floor
+    relative."""
+    rng = np.random.default_rng(1)
+    prior = rng.dirichlet(np.ones(10), 20)
+    prior[:, :3] = 0.0
+    prior = jnp.asarray(prior / prior.sum(axis=1, keepdims=True), jnp.float32)
+    shares = apg.residual_shares(prior, jnp.zeros_like(prior), floor)
+    B = np.asarray(action_to_bandwidth(shares_to_action(shares), 200e3))
+    np.testing.assert_allclose(B[:, :3], floor * 200e3 / (1 + 3 * floor), rtol=0.15)
+    np.testing.assert_allclose(B[:, 3:], np.asarray(prior[:, 3:]) * 200e3,
+                               rtol=10 * floor + 1e-5)  # fmt: skip
+
+
 @jax.jit
 def _visited_states(scenario):
     """Four states, each after a reset and three unequal-split cycles."""
@@ -194,7 +211,8 @@ def test_scheme_keyed_residual_shares_mpcs_random_numbers():
 
 
 def test_prior_settings_are_checked():
-    """A prior needs the token network and a causal scheme; the error names the field."""
+    """A prior needs the token network and a causal scheme, its key and floor need a
+    prior, and the floor lies in (0, MAX_PRIOR_FLOOR]; the error names the field."""
     with pytest.raises(ValueError, match=r"APGConfig.prior: needs network 'tokens'"):
         apg.APGConfig(prior="greedy")
     with pytest.raises(ValueError, match=r"APGConfig.prior: must be '' or a causal"):
@@ -205,3 +223,8 @@ def test_prior_settings_are_checked():
         apg.APGConfig(network="tokens", normalize_obs=False, prior_key="observation")
     with pytest.raises(ValueError, match=r"APGConfig.prior_key: must be one of \('fixed', "):
         apg.APGConfig(network="tokens", normalize_obs=False, prior="greedy", prior_key="fresh")
+    with pytest.raises(ValueError, match=r"APGConfig.prior_floor: needs a prior"):
+        apg.APGConfig(network="tokens", normalize_obs=False, prior_floor=1e-7)
+    for floor in (0.0, -1e-4, float("nan"), 2 * apg.MAX_PRIOR_FLOOR):
+        with pytest.raises(ValueError, match=r"APGConfig.prior_floor: must lie in \(0, 0.01\]"):
+            apg.APGConfig(network="tokens", normalize_obs=False, prior="greedy", prior_floor=floor)

@@ -120,6 +120,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 #: 3/3 seeds at 75, 100 and 150 kHz (README "The best learned allocator"). Its training
 #: plans with mpc in every cycle, so it takes longer, the more so the more sensors.
 MANY_SENSORS = 10
+#: Largest `APGConfig.prior_floor`: a floor at the equal share of 100 sensors.
+MAX_PRIOR_FLOOR = 1e-2
 
 
 def measured_best_preset(scenario: Scenario) -> str:
@@ -174,6 +176,11 @@ class APGConfig:
     # mpc_residual); fresh paths each cycle keyed by the observed channel ("observation") or by
     # the allocator's cycle key ("scheme": mpc's own in an evaluation on the same key)
     prior_key: str = "fixed"
+    # floor of a prior share in the residual logits, log(max(w, prior_floor)): what a
+    # sensor the prior switches off still gets. 1e-4 (the presets) spends K·1e-4 of the
+    # budget below every rate's onset, ~1.3e-5 of tr(M P_t) per cycle against mpc at K = 10,
+    # 200 kHz; 1e-7 ~1e-8 (README, `experiments.prior_floor`)
+    prior_floor: float = PRIOR_FLOOR
 
     def __post_init__(self) -> None:
         check = ConfigChecker(self)
@@ -193,6 +200,9 @@ class APGConfig:
         check.require(self.prior or self.prior_key == "fixed", "prior_key",
                       "needs a prior (it keys the prior's planner)")  # fmt: skip
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
+        check.interval("prior_floor", 0.0, MAX_PRIOR_FLOOR, closed_low=False)
+        check.require(self.prior or self.prior_floor == PRIOR_FLOOR, "prior_floor",
+                      "needs a prior (it floors the prior's shares)")  # fmt: skip
         check.require(
             self.total_steps >= self.batch_size,
             "total_steps",
@@ -252,20 +262,25 @@ def actor_action(
     """a = tanh(f(o)) ∈ (−1, 1)^K, o normalised first when `config.normalize_obs`; the
     token network reads `sensor_tokens(o, scenario)` instead (model §6.4), and with a
     `config.prior` corrects that scheme's shares w: a = `shares_to_action`(softmax(log
-    max(w, PRIOR_FLOOR) + f)), the prior planning with `key` (obs's batch axes) where
+    max(w, prior_floor) + f)), the prior planning with `key` (obs's batch axes) where
     `config.prior_key` is "scheme"."""
     if config.prior:
         prior = prior_shares(obs, scenario, config.prior, config.prior_key, key)
         tokens = with_prior(sensor_tokens(obs, scenario), prior)
         correction = TokenActor(config.hidden, out_gain=0.0).apply(params, tokens)
-        logits = jnp.log(jnp.maximum(prior, PRIOR_FLOOR)) + correction
-        return shares_to_action(jax.nn.softmax(logits, axis=-1))
+        return shares_to_action(residual_shares(prior, correction, config.prior_floor))
     if config.network == "tokens":
         return jnp.tanh(TokenActor(config.hidden).apply(params, sensor_tokens(obs, scenario)))
     if config.normalize_obs:
         obs = stats.normalize(obs, config.obs_clip)
     K = obs.channel.shape[-1]
     return jnp.tanh(Actor(K, 1, config.hidden).apply(params, obs))
+
+
+def residual_shares(prior: Array, correction: Array, floor: float) -> Array:
+    """softmax(log max(w, floor) + z) over the last axis: the residual policy's shares
+    (model §6.4), the prior's w (floored) where the correction z is zero."""
+    return jax.nn.softmax(jnp.log(jnp.maximum(prior, floor)) + correction, axis=-1)
 
 
 def init_actor(key: Array, scenario: Scenario, config: APGConfig) -> Params:

@@ -1,0 +1,141 @@
+"""What the residual policy's prior floor costs: the untrained residual actor's expected
+cost tr(M P_t) per cycle against its prior's own allocation (model §6.4).
+
+    python -m experiments.prior_floor [--quick] [--out DIR] [--seed 0] [--episodes N]
+        [--system k10] [--b-max 200e3] [--prior mpc] [--floors 1e-4 1e-7]
+
+The residual policy allocates softmax(log max(w, floor) + z); with a zero correction z
+a sensor the prior switches off (w = 0) still gets floor·B_max, below every rate's onset,
+and the others lose it. Along the prior's own episodes (key --seed; every cycle the prior
+plans on a fresh key, as mpc does in an evaluation), each cycle's posterior expected cost
+of the floored split (eq. B_k of `shares_to_action`, as the actor plays it) is paired with
+that of the prior's bandwidths on the same state: the table gives the mean difference
+(95% CI over episodes), and how many sensors the prior switches off per cycle. Writes
+prior_floor.{csv,json} to DIR (runs/prior_floor).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from typing import Any
+
+from experiments import setup
+from sc3jax.evaluation.sweep import write_csv
+
+NAME = "prior_floor"
+DEFAULT_FLOORS = (1e-4, 1e-7)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    setup.configure_cpu(sharded=False)
+    import jax
+    import numpy as np
+
+    args = _parse(argv)
+    out = setup.out_dir(args, NAME)
+    clock = setup.RunClock()
+    costs = _floor_costs(args.scenario, args.prior, tuple(args.floors), args.episodes,
+                         jax.random.key(args.seed))  # fmt: skip
+    costs = jax.tree.map(np.asarray, costs)
+    switched_off = float(costs["switched_off"].mean())
+    rows = []
+    for floor, cost in zip(args.floors, costs["floored"], strict=True):
+        per_episode = (cost - costs["prior"]).mean(axis=1)
+        rows.append({
+            "prior": args.prior, "floor": floor, "prior_cost": float(costs["prior"].mean()),
+            "diff_mean": float(per_episode.mean()),
+            "diff_ci95": float(1.96 * per_episode.std(ddof=1) / np.sqrt(args.episodes)),
+            "switched_off_per_cycle": switched_off,
+        })  # fmt: skip
+        r = rows[-1]
+        print(f"floor {floor:<8g} tr(M P) − the prior's {r['diff_mean']:+.3e} ± "
+              f"{r['diff_ci95']:.1e} (prior {r['prior_cost']:.5f}; "
+              f"{switched_off:.2f} sensors off per cycle)", flush=True)  # fmt: skip
+    paths = setup.output_paths(out, NAME)
+    write_csv(rows, paths["csv"])
+    budget = {"episodes": args.episodes, "system": args.system, "B_max": args.b_max,
+              "prior": args.prior, "floors": list(args.floors)}  # fmt: skip
+    setup.write_json(paths["json"], {**clock.info(args.quick, budget), "rows": rows})
+    return {"rows": rows}
+
+
+def _floor_costs(scenario, prior: str, floors: tuple[float, ...], episodes: int, key):
+    """Per cycle (episodes, horizon): the prior's tr(M P_t), each floor's (floors, ...),
+    and the number of sensors the prior gives no bandwidth, along the prior's episodes."""
+    import jax
+    import jax.numpy as jnp
+
+    from sc3jax import env
+    from sc3jax.agents.apg import residual_shares
+    from sc3jax.loop.wrappers import action_to_bandwidth, shares_to_action
+    from sc3jax.schemes import planning
+    from sc3jax.schemes.registry import get_scheme
+
+    s = scenario
+    allocate = get_scheme(prior)
+
+    def cost(B, state):
+        return planning.expected_cost(env.posterior_cov(B, state, s), s)
+
+    def cycle(state, cycle_key):
+        k_plan, k_step = jax.random.split(cycle_key)
+        B = allocate(k_plan, state, s)
+        shares = planning.bandwidth_shares(B)
+        zero = jnp.zeros_like(shares)
+        floored = jnp.stack([
+            cost(action_to_bandwidth(shares_to_action(residual_shares(shares, zero, f)),
+                                     s.B_max), state)
+            for f in floors
+        ])  # fmt: skip
+        record = {"prior": cost(B, state), "floored": floored, "switched_off": jnp.sum(B == 0)}
+        return env.step_bandwidth(k_step, state, B, s)[0], record
+
+    def episode(episode_key):
+        k_reset, k_cycles = jax.random.split(episode_key)
+        state, _ = env.reset(k_reset, s)
+        return jax.lax.scan(cycle, state, jax.random.split(k_cycles, s.horizon))[1]
+
+    records = jax.jit(jax.vmap(episode))(jax.random.split(key, episodes))
+    records["floored"] = jnp.moveaxis(records["floored"], -1, 0)
+    return records
+
+
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    """The flags, each checked before anything compiles (a bad one: usage error, exit 2)."""
+    import numpy as np
+
+    from experiments.apg_ablation import one_point_grid, one_point_scenario
+    from sc3jax.agents.apg import MAX_PRIOR_FLOOR
+    from sc3jax.loop.scenario import SYSTEMS
+    from sc3jax.schemes.registry import causal_scheme_names, is_causal_scheme
+
+    def add(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--episodes", type=int, default=None, help="default 16 (--quick 2)")
+        p.add_argument("--system", default="k10", choices=SYSTEMS)
+        p.add_argument("--b-max", type=float, default=200e3, help="bandwidth budget in Hz")
+        p.add_argument("--prior", default="mpc", help="the causal scheme the residual corrects")
+        p.add_argument("--floors", type=float, nargs="+", default=list(DEFAULT_FLOORS),
+                       help=f"prior floors in (0, {MAX_PRIOR_FLOOR:g}]")  # fmt: skip
+
+    args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
+    if args.episodes is None:
+        args.episodes = 2 if args.quick else 16
+    if args.episodes < 2:
+        setup.usage_error(NAME, f"--episodes: must be >= 2 (a CI needs two), got {args.episodes}")
+    if not is_causal_scheme(args.prior):
+        causal = ", ".join(causal_scheme_names())
+        setup.usage_error(NAME, f"--prior: must be a causal registered scheme ({causal}), "
+                                f"got {args.prior!r}")  # fmt: skip
+    # checked in float32, the dtype the shares are floored in (a tiny floor rounds to 0)
+    bad = [f for f in args.floors if not 0.0 < np.float32(f) <= MAX_PRIOR_FLOOR]
+    if bad:
+        setup.usage_error(NAME, f"--floors: each must lie in (0, {MAX_PRIOR_FLOOR:g}], got {bad}")
+    # a bad budget: usage error before anything compiles
+    grid = one_point_grid(args.system, args.b_max, NAME, unit="Hz")
+    args.scenario = one_point_scenario(grid, NAME)
+    return args
+
+
+if __name__ == "__main__":
+    main()
