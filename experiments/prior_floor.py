@@ -10,7 +10,8 @@ and the others lose it. Along the prior's own episodes (key --seed; every cycle 
 plans on a fresh key, as mpc does in an evaluation), each cycle's posterior expected cost
 of the floored split (eq. B_k of `shares_to_action`, as the actor plays it) is paired with
 that of the prior's bandwidths on the same state: the table gives the mean difference
-(95% CI over episodes), and how many sensors the prior switches off per cycle. Writes
+(95% CI over episodes; an episode with a non-finite cost is counted and left
+out), and how many sensors the prior switches off per cycle. Writes
 prior_floor.{csv,json} to DIR (runs/prior_floor).
 """
 
@@ -19,6 +20,8 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 from experiments import setup
 from sc3jax.evaluation.sweep import write_csv
@@ -30,7 +33,8 @@ DEFAULT_FLOORS = (1e-4, 1e-7)
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     setup.configure_cpu(sharded=False)
     import jax
-    import numpy as np
+
+    from sc3jax.evaluation.evaluate import paired_stats
 
     args = _parse(argv)
     out = setup.out_dir(args, NAME)
@@ -39,19 +43,22 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                          jax.random.key(args.seed))  # fmt: skip
     costs = jax.tree.map(np.asarray, costs)
     switched_off = float(costs["switched_off"].mean())
+    prior_per_episode = costs["prior"].mean(axis=1)
     rows = []
     for floor, cost in zip(args.floors, costs["floored"], strict=True):
-        per_episode = (cost - costs["prior"]).mean(axis=1)
+        # an episode with a non-finite cost (a diverged loop) is left out and counted
+        diff_mean, diff_ci95, finite = paired_stats(cost.mean(axis=1), prior_per_episode)
         rows.append({
-            "prior": args.prior, "floor": floor, "prior_cost": float(costs["prior"].mean()),
-            "diff_mean": float(per_episode.mean()),
-            "diff_ci95": float(1.96 * per_episode.std(ddof=1) / np.sqrt(args.episodes)),
+            "prior": args.prior, "floor": floor,
+            "prior_cost": float(np.nanmean(prior_per_episode)), "diff_mean": diff_mean,
+            "diff_ci95": diff_ci95, "nonfinite_episodes": args.episodes - finite,
             "switched_off_per_cycle": switched_off,
         })  # fmt: skip
         r = rows[-1]
         print(f"floor {floor:<8g} tr(M P) − the prior's {r['diff_mean']:+.3e} ± "
-              f"{r['diff_ci95']:.1e} (prior {r['prior_cost']:.5f}; "
-              f"{switched_off:.2f} sensors off per cycle)", flush=True)  # fmt: skip
+              f"{r['diff_ci95']:.1e} (prior {r['prior_cost']:.5f}; {switched_off:.2f} "
+              f"sensors off per cycle; {r['nonfinite_episodes']} non-finite episodes)",
+              flush=True)  # fmt: skip
     paths = setup.output_paths(out, NAME)
     write_csv(rows, paths["csv"])
     budget = {"episodes": args.episodes, "system": args.system, "B_max": args.b_max,
@@ -103,8 +110,6 @@ def _floor_costs(scenario, prior: str, floors: tuple[float, ...], episodes: int,
 
 def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     """The flags, each checked before anything compiles (a bad one: usage error, exit 2)."""
-    import numpy as np
-
     from experiments.apg_ablation import one_point_grid, one_point_scenario
     from sc3jax.agents.apg import MAX_PRIOR_FLOOR
     from sc3jax.loop.scenario import SYSTEMS

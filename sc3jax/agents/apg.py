@@ -177,9 +177,9 @@ class APGConfig:
     # the allocator's cycle key ("scheme": mpc's own in an evaluation on the same key)
     prior_key: str = "fixed"
     # floor of a prior share in the residual logits, log(max(w, prior_floor)): what a
-    # sensor the prior switches off still gets. 1e-4 (the presets) spends K·1e-4 of the
-    # budget below every rate's onset, ~1.3e-5 of tr(M P_t) per cycle against mpc at K = 10,
-    # 200 kHz; 1e-7 ~1e-8 (README, `experiments.prior_floor`)
+    # sensor the prior switches off still gets, below every rate's onset. 1e-4 (the presets)
+    # costs ~1.3e-5 of tr(M P_t) per cycle against mpc at K = 10, 200 kHz; 1e-7 ~1e-8
+    # (README, `experiments.prior_floor`)
     prior_floor: float = PRIOR_FLOOR
 
     def __post_init__(self) -> None:
