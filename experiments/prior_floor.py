@@ -6,8 +6,8 @@ cost tr(M P_t) per cycle against its prior's own allocation (model §6.4).
 
 The residual policy allocates softmax(log max(w, floor) + z); with a zero correction z
 a sensor the prior switches off (w = 0) still gets floor·B_max, below every rate's onset,
-and the others lose it. Along the prior's own episodes (key --seed; every cycle the prior
-plans on a fresh key, as mpc does in an evaluation), each cycle's posterior expected cost
+and the others lose it. Along the prior's own episodes (key --seed, with an evaluation's
+episode, cycle and scheme keys, `run_episode`'s), each cycle's posterior expected cost
 of the floored split (eq. B_k of `shares_to_action`, as the actor plays it) is paired with
 that of the prior's bandwidths on the same state: the table gives the mean difference
 (95% CI over episodes; an episode with a non-finite cost is counted and left
@@ -77,6 +77,7 @@ def _floor_costs(scenario, prior: str, floors: tuple[float, ...], episodes: int,
     from sc3jax.agents.apg import residual_shares
     from sc3jax.loop.wrappers import action_to_bandwidth, shares_to_action
     from sc3jax.schemes import planning
+    from sc3jax.schemes.episode import cycle_keys, scheme_key
     from sc3jax.schemes.registry import get_scheme
 
     s = scenario
@@ -86,8 +87,7 @@ def _floor_costs(scenario, prior: str, floors: tuple[float, ...], episodes: int,
         return planning.expected_cost(env.posterior_cov(B, state, s), s)
 
     def cycle(state, cycle_key):
-        k_plan, k_step = jax.random.split(cycle_key)
-        B = allocate(k_plan, state, s)
+        B = allocate(scheme_key(cycle_key), state, s)
         shares = planning.bandwidth_shares(B)
         zero = jnp.zeros_like(shares)
         floored = jnp.stack([
@@ -96,12 +96,11 @@ def _floor_costs(scenario, prior: str, floors: tuple[float, ...], episodes: int,
             for f in floors
         ])  # fmt: skip
         record = {"prior": cost(B, state), "floored": floored, "switched_off": jnp.sum(B == 0)}
-        return env.step_bandwidth(k_step, state, B, s)[0], record
+        return env.step_bandwidth(cycle_key, state, B, s)[0], record
 
-    def episode(episode_key):
-        k_reset, k_cycles = jax.random.split(episode_key)
-        state, _ = env.reset(k_reset, s)
-        return jax.lax.scan(cycle, state, jax.random.split(k_cycles, s.horizon))[1]
+    def episode(episode_key):  # `run_episode`'s keys, recording the pre-step states' costs
+        k_reset, keys = cycle_keys(episode_key, s)
+        return jax.lax.scan(cycle, env.reset(k_reset, s)[0], keys)[1]
 
     records = jax.jit(jax.vmap(episode))(jax.random.split(key, episodes))
     records["floored"] = jnp.moveaxis(records["floored"], -1, 0)
