@@ -110,7 +110,7 @@ def _floor_costs(scenario, prior: str, floors: tuple[float, ...], episodes: int,
 def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     """The flags, each checked before anything compiles (a bad one: usage error, exit 2)."""
     from experiments.apg_ablation import one_point_grid, one_point_scenario
-    from sc3jax.agents.apg import MAX_PRIOR_FLOOR
+    from sc3jax.agents.apg import MAX_PRIOR_FLOOR, APGConfig
     from sc3jax.loop.scenario import SYSTEMS
     from sc3jax.schemes.registry import causal_scheme_names, is_causal_scheme
 
@@ -131,10 +131,11 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         causal = ", ".join(causal_scheme_names())
         setup.usage_error(NAME, f"--prior: must be a causal registered scheme ({causal}), "
                                 f"got {args.prior!r}")  # fmt: skip
-    # checked in float32, the dtype the shares are floored in (a tiny floor rounds to 0)
-    bad = [f for f in args.floors if not 0.0 < np.float32(f) <= MAX_PRIOR_FLOOR]
-    if bad:
-        setup.usage_error(NAME, f"--floors: each must lie in (0, {MAX_PRIOR_FLOOR:g}], got {bad}")
+    for floor in args.floors:  # the residual config's own rule (range, float32)
+        try:
+            APGConfig(network="tokens", normalize_obs=False, prior=args.prior, prior_floor=floor)
+        except ValueError as error:
+            setup.usage_error(NAME, f"--floors: {error}")
     # a bad budget: usage error before anything compiles
     grid = one_point_grid(args.system, args.b_max, NAME, unit="Hz")
     args.scenario = one_point_scenario(grid, NAME)

@@ -228,3 +228,5 @@ def test_prior_settings_are_checked():
     for floor in (0.0, -1e-4, float("nan"), 2 * apg.MAX_PRIOR_FLOOR):
         with pytest.raises(ValueError, match=r"APGConfig.prior_floor: must lie in \(0, 0.01\]"):
             apg.APGConfig(network="tokens", normalize_obs=False, prior="greedy", prior_floor=floor)
+    with pytest.raises(ValueError, match=r"APGConfig.prior_floor: must be > 0 in float32"):
+        apg.APGConfig(network="tokens", normalize_obs=False, prior="greedy", prior_floor=1e-50)

@@ -54,6 +54,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -201,6 +202,9 @@ class APGConfig:
                       "needs a prior (it keys the prior's planner)")  # fmt: skip
         check.positive(("learning_rate", "adam_eps", "max_grad_norm", "obs_clip"))
         check.interval("prior_floor", 0.0, MAX_PRIOR_FLOOR, closed_low=False)
+        # applied in float32, where a tiny floor rounds to 0 (log 0 in the logits)
+        check.require(np.float32(self.prior_floor) > 0, "prior_floor",
+                      "must be > 0 in float32, the dtype it is applied in")  # fmt: skip
         check.require(self.prior or self.prior_floor == PRIOR_FLOOR, "prior_floor",
                       "needs a prior (it floors the prior's shares)")  # fmt: skip
         check.require(
