@@ -629,8 +629,9 @@ def _add_agent_args(p: argparse.ArgumentParser) -> None:
                         "observation normalisation; sac/td3: sb3, tuned; apg: default, "
                         "tokens = the sensor-token actor, greedy_residual / "
                         "mpc_residual = tokens correcting greedy's / mpc's allocation, "
-                        "mpc_residual_keyed = mpc's planned on the cycle's key) "
-                        "(default: the agent's own: ppo, sac, td3 tuned; apg best, from "
+                        "mpc_residual_keyed = mpc's planned on the cycle's key, "
+                        "mpc_residual_floor = that at learning rate 1e-3, prior floor "
+                        "1e-7) (default: the agent's own: ppo, sac, td3 tuned; apg best, from "
                         f"{agents.apg.MANY_SENSORS} sensors on mpc_residual)")  # fmt: skip
     group = p.add_argument_group("agent settings (each applies to the agents named)")
     owners: dict[str, list[tuple[str, Any]]] = {}

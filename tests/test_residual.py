@@ -3,6 +3,8 @@ bandwidth split, an untrained residual actor allocates what its prior does, its 
 against finite differences in float64, and its settings are checked."""
 
 import dataclasses
+import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -230,3 +232,16 @@ def test_prior_settings_are_checked():
             apg.APGConfig(network="tokens", normalize_obs=False, prior="greedy", prior_floor=floor)
     with pytest.raises(ValueError, match=r"APGConfig.prior_floor: must be > 0 in float32"):
         apg.APGConfig(network="tokens", normalize_obs=False, prior="greedy", prior_floor=1e-50)
+
+
+def test_floor_preset_is_the_configuration_measured():
+    """Preset mpc_residual_floor is field for field the config of the K = 10 runs the README
+    reports for it (their JSON in docs/results), the progress line aside."""
+    results = Path(__file__).parents[1] / "docs" / "results"
+    measured = sorted(results.glob("apg_ablation_k10_*_mpc_residual_keyed_floor1e-7_train*.json"))
+    assert len(measured) >= 6
+    preset = dataclasses.asdict(agents.make_config("apg", "mpc_residual_floor"))
+    for path in measured:
+        (variant,) = json.loads(path.read_text())["variants"]
+        recorded = {**variant["config"], "progress_every": preset["progress_every"]}
+        assert {k: preset[k] for k in recorded} == recorded, path.name

@@ -105,7 +105,9 @@ NETWORKS = ("three_path", "tokens")
 #: seeds at 75, 100 and 150 kHz where "best" ties it, and ties it at 200 kHz (it is
 #: `sc3jax train`'s agent from `MANY_SENSORS` sensors on); "mpc_residual_keyed" plans
 #: its prior on the cycle's scheme key (fresh paths, mpc's own in an evaluation) at
-#: learning rate 3e-3: it beats mpc at 200 kHz, 3/3, and at 150 kHz for 1 of 3 (README).
+#: learning rate 3e-3: it beats mpc at 200 kHz, 3/3, and at 150 kHz for 1 of 3 (README);
+#: "mpc_residual_floor" plans on that key at learning rate 1e-3 with the prior floor 1e-7:
+#: it beats greedy and mpc with 3/3 seeds at 75, 150 and 200 kHz (not yet run at 100).
 _TOKENS = {"network": "tokens", "normalize_obs": False}
 _MPC_RESIDUAL = {**_TOKENS, "prior": "mpc", "total_steps": 51_200, "num_envs": 32}
 PRESETS: dict[str, dict[str, Any]] = {
@@ -115,6 +117,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "greedy_residual": {**_TOKENS, "prior": "greedy"},
     "mpc_residual": _MPC_RESIDUAL,
     "mpc_residual_keyed": {**_MPC_RESIDUAL, "prior_key": "scheme", "learning_rate": 3e-3},
+    "mpc_residual_floor": {**_MPC_RESIDUAL, "prior_key": "scheme", "prior_floor": 1e-7},
 }
 #: From this many sensors on, `sc3jax train` trains "mpc_residual" by default: at
 #: K = n = 10 the network alone ("best") ties mpc, the correction of mpc beats it with
