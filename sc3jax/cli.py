@@ -632,7 +632,7 @@ def _add_agent_args(p: argparse.ArgumentParser) -> None:
                         "mpc_residual_keyed = mpc's planned on the cycle's key, "
                         "mpc_residual_floor = that at learning rate 1e-3, prior floor "
                         "1e-7) (default: the agent's own: ppo, sac, td3 tuned; apg best, from "
-                        f"{agents.apg.MANY_SENSORS} sensors on mpc_residual)")  # fmt: skip
+                        f"{agents.apg.MANY_SENSORS} sensors on mpc_residual_floor)")  # fmt: skip
     group = p.add_argument_group("agent settings (each applies to the agents named)")
     owners: dict[str, list[tuple[str, Any]]] = {}
     for spec in agents.AGENTS.values():

@@ -134,8 +134,9 @@ def test_agent_flags_build_the_config():
     assert few.num_sensors < agents.apg.MANY_SENSORS <= many.num_sensors
     assert _agent_config(parser.parse_args(["train"]), few) == default
     residual = _agent_config(parser.parse_args(["train"]), many)
-    assert residual == agents.make_config("apg", "mpc_residual")
-    assert (residual.network, residual.prior) == ("tokens", "mpc")
+    assert residual == agents.make_config("apg", "mpc_residual_floor")
+    assert (residual.network, residual.prior, residual.prior_key) == ("tokens", "mpc", "scheme")
+    assert residual.prior_floor == 1e-7
     named = _agent_config(parser.parse_args(["train", "--preset", "best"]), many)
     assert named == default
     ppo_many = _agent_config(parser.parse_args(["train", "--algo", "ppo"]), many)

@@ -117,7 +117,7 @@ def test_default_agent_and_presets():
         assert {spec.default_preset_for(few), spec.default_preset_for(many)} <= set(spec.presets)
     apg = agents.get_agent("apg")
     assert apg.default_preset_for(few) == apg.default_preset == "best"
-    assert apg.default_preset_for(many) == "mpc_residual"
+    assert apg.default_preset_for(many) == "mpc_residual_floor"
     with pytest.raises(ValueError, match="no agent has preset 'fast'"):
         agents.default_agent_for("fast")
 
