@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from sc3jax.agents import apg, ppo, sac, td3
+from sc3jax.loop.scenario import Scenario
 
 #: The budget's keys that are PPOConfig fields.
 PPO_FIELDS = ("total_steps", "num_steps", "minibatch_size", "epochs")
@@ -38,15 +39,20 @@ def ppo_config(quick: bool, preset: str = "tuned", **fields: Any) -> ppo.PPOConf
     return ppo.PPOConfig(**{**ppo.PRESETS[preset], **{k: b[k] for k in PPO_FIELDS}, **fields})
 
 
-def apg_config(quick: bool) -> apg.APGConfig:
-    """The `apg` agent of the cost figures (model §6.3): preset "best", `sc3jax train`'s
-    below `apg.MANY_SENSORS` sensors (2e6 env steps of 32 environments; figures stored
-    before it have 4e5 or 4e6 steps of 64, their JSON says), or 4 gradient steps of 8
-    environments × 16 cycles with --quick. The K = 10 figure keeps it too: the residual
-    preset `sc3jax train` picks there plans with mpc in every training cycle (README)."""
-    if quick:
-        return apg.APGConfig(total_steps=512, num_envs=8)
-    return apg.APGConfig(**apg.PRESETS["best"])
+def apg_config(quick: bool, scenario: Scenario | None = None) -> apg.APGConfig:
+    """The `apg` agent of the cost figures (model §6.3): the preset `sc3jax train` picks
+    for `scenario` (`apg.measured_best_preset`; "best" without one), with 4 gradient steps
+    of 8 environments × 16 cycles under --quick.
+
+    Below `apg.MANY_SENSORS` sensors that is "best" (2e6 env steps of 32 environments;
+    figures stored before it have 4e5 or 4e6 steps of 64, their JSON says); from there on
+    (the K = 10 figure) "mpc_residual_floor", whose training plans with mpc in every
+    cycle (README "The best learned allocator"). A grid's points share one sensor count
+    (their scenarios are stacked), so one config serves the whole figure.
+    """
+    preset = "best" if scenario is None else apg.measured_best_preset(scenario)
+    quick_shape = {"total_steps": 512, "num_envs": 8} if quick else {}
+    return apg.APGConfig(**{**apg.PRESETS[preset], **quick_shape})
 
 
 def algorithm_budget(quick: bool, offpolicy_steps: int | None = None) -> dict[str, Any]:

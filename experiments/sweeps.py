@@ -120,7 +120,8 @@ def settings(args: argparse.Namespace, spec: SweepSpec) -> dict[str, Any]:
     b = figure_budget(args, spec)
     chunk = args.chunk_size or b["chunk_size"]
     ppo = budgets.ppo_config(args.quick)
-    extra = {"apg": dataclasses.asdict(budgets.apg_config(args.quick))} if "apg" in schemes else {}
+    apg = budgets.apg_config(args.quick, spec.base_scenario()) if "apg" in schemes else None
+    extra = {"apg": dataclasses.asdict(apg)} if apg else {}
     return {"ppo": dataclasses.asdict(ppo) if "drl" in schemes else None, **extra,
             "seeds": b["seeds"], "train_seed": args.seed, "eval_seed": args.seed,
             "episodes": b["episodes"], "chunk_size": chunk}  # fmt: skip
@@ -216,7 +217,10 @@ def learned_rows_runner(args: argparse.Namespace, spec: SweepSpec):
     one program on the same keys, or None without any (e.g. `--schemes apg greedy` adds
     APG to a figure without the paper's PPO: `--merge`)."""
     b = figure_budget(args, spec)
-    configs = {"drl": budgets.ppo_config(args.quick), "apg": budgets.apg_config(args.quick)}
+    configs = {
+        "drl": budgets.ppo_config(args.quick),
+        "apg": budgets.apg_config(args.quick, spec.base_scenario()),
+    }
     learned = [name for name in LEARNED if name in spec.schemes]
     if not learned:
         return None

@@ -236,6 +236,24 @@ def test_learned_rows_are_any_of_drl_and_apg():
     assert runner("drl").names == ("drl",) and runner("equal", "greedy") is None
 
 
+@pytest.mark.parametrize("quick", [True, False])
+def test_apg_row_trains_the_preset_sc3jax_train_picks(quick):
+    """A figure's `apg` row is the agent `sc3jax train` would train there: the network
+    alone below `apg.MANY_SENSORS` sensors, the mpc correction with its 1e-7 floor at
+    K = 10; the sweep's settings (its chunk hash) and its trainer agree on it."""
+    from experiments import cost_vs_bmax, k10
+    from sc3jax.agents import apg
+
+    args = setup.parse_args("x", ["--quick"] if quick else [], sweeps.add_spec_args, name="x")
+    for spec, preset in ((cost_vs_bmax.SPEC, "best"), (k10.SPEC, "mpc_residual_floor")):
+        assert apg.measured_best_preset(spec.base_scenario()) == preset
+        trained = sweeps.learned_rows_runner(args, spec).settings["also"]["apg"]["config"]
+        assert trained == sweeps.settings(args, spec)["apg"]
+        fields = {**apg.PRESETS[preset], **({"total_steps": 512, "num_envs": 8} if quick else {})}
+        assert {k: trained[k] for k in fields} == fields
+        assert trained["prior"] == apg.PRESETS[preset].get("prior", "")
+
+
 def test_merge_replaces_learned_rows_and_compares_the_others(capsys):
     """A learned row (apg, its seeds) of other training settings replaces the saved one
     without a comparison; a baseline of another cost is refused."""
