@@ -255,7 +255,9 @@ def test_more_epochs_per_dagger_step_fit_the_teacher_closer_per_label():
         tuned = dataclasses.replace(config, distill_epochs=epochs)
         _, metrics = apg.distill(jax.random.key(0), s, tuned, teacher="greedy", updates=10)
         losses.append(np.asarray(metrics["distill_loss"]))
-    np.testing.assert_allclose(losses[0][0], losses[1][0], rtol=1e-4)
+    # Two programs (1 and 4 epochs) round differently: 1.2e-4 apart on an AMD EPYC;
+    # another key's labels move this loss by about 3 %.
+    np.testing.assert_allclose(losses[0][0], losses[1][0], rtol=1e-3)
     assert losses[1][-3:].mean() < 0.5 * losses[0][-3:].mean(), losses
 
 
