@@ -106,8 +106,7 @@ NETWORKS = ("three_path", "tokens")
 #: "mpc_residual_keyed" plans its prior on the cycle's scheme key (fresh paths, mpc's own
 #: in an evaluation) at learning rate 3e-3: it beats mpc at 200 kHz, 3/3, and at 150 kHz
 #: for 1 of 3 (README); "mpc_residual_floor" plans on that key at learning rate 1e-3 with
-#: the prior floor 1e-7: it beats greedy and mpc with 3/3 seeds at 10, 50, 75, 100, 150
-#: and 200 kHz (it is `sc3jax train`'s agent from `MANY_SENSORS` sensors on).
+#: the prior floor 1e-7 (`sc3jax train`'s agent from `MANY_SENSORS` sensors on, below).
 _TOKENS = {"network": "tokens", "normalize_obs": False}
 _MPC_RESIDUAL = {**_TOKENS, "prior": "mpc", "total_steps": 51_200, "num_envs": 32}
 PRESETS: dict[str, dict[str, Any]] = {
