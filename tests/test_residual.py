@@ -239,7 +239,7 @@ def test_floor_preset_is_the_configuration_measured():
     reports for it (their JSON in docs/results), the progress line aside."""
     results = Path(__file__).parents[1] / "docs" / "results"
     measured = sorted(results.glob("apg_ablation_k10_*_mpc_residual_keyed_floor1e-7_*.json"))
-    assert len(measured) >= 18
+    assert len(measured) >= 19
     preset = dataclasses.asdict(agents.make_config("apg", "mpc_residual_floor"))
     for path in measured:
         (variant,) = json.loads(path.read_text())["variants"]
