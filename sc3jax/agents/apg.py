@@ -120,7 +120,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 #: From this many sensors on, `sc3jax train` trains "mpc_residual_floor" by default: at
 #: K = n = 10 the network alone ("best") ties mpc, this correction of mpc beats it with
-#: 3/3 seeds at 10, 50, 75, 100, 150 and 200 kHz (README "The best learned allocator"). Its
+#: 3/3 seeds at 10, 20, 50, 75, 100, 150 and 200 kHz (README "The best learned allocator"). Its
 #: training plans with mpc in every cycle, so it takes longer, the more so the more sensors.
 MANY_SENSORS = 10
 #: Largest `APGConfig.prior_floor`: a floor at the equal share of 100 sensors.
@@ -136,7 +136,7 @@ def measured_best_preset(scenario: Scenario) -> str:
     Returns:
       "best" below `MANY_SENSORS` sensors, where it beats greedy and mpc at every
       paper point measured (K = 3); "mpc_residual_floor" from there on (measured at
-      K = n = 10: it beats both with 3/3 seeds at 10, 50, 75, 100, 150 and 200 kHz, where
+      K = n = 10: it beats both with 3/3 seeds at 10, 20, 50, 75, 100, 150 and 200 kHz, where
       "mpc_residual" ties mpc at 200 kHz and "mpc_residual_keyed" for 2 of 3 seeds at
       150 kHz)."""
     return "mpc_residual_floor" if scenario.num_sensors >= MANY_SENSORS else "best"
