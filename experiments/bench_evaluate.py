@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -64,14 +63,6 @@ def _worker(args: argparse.Namespace) -> None:
                       "episode_cost": result.episode_cost.tolist()}))  # fmt: skip
 
 
-def _run_worker(argv: list[str], devices: int) -> dict[str, Any]:
-    done = subprocess.run([sys.executable, "-m", f"experiments.{NAME}", *argv, "--worker",
-                           str(devices)], capture_output=True, text=True)  # fmt: skip
-    if done.returncode != 0:
-        raise RuntimeError(f"{NAME}: the {devices}-device run failed:\n{done.stderr[-2000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
-
-
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parse(argv)
@@ -80,7 +71,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         return {}
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
-    one, split = (_run_worker(argv, count) for count in (1, args.devices))
+    one, split = (
+        setup.run_fresh(NAME, [*argv, "--worker", str(count)]) for count in (1, args.devices)
+    )
     gaps = [abs(b - a) / abs(a) for a, b in zip(one["episode_cost"], split["episode_cost"],
                                                 strict=True)]  # fmt: skip
     payload = {"system": args.system, "B_max": args.b_max * 1e3, "scheme": args.scheme,

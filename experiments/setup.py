@@ -10,7 +10,9 @@ runs on one core). Flags the user already set in `XLA_FLAGS` win.
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -119,6 +121,17 @@ def write_rows_csv(path: Path, rows: Sequence[dict]) -> None:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)
+
+
+def run_fresh(script: str, argv: Sequence[str], env: dict[str, str] | None = None) -> Any:
+    """`python -m experiments.<script> <argv>` in a fresh interpreter (XLA reads its flags
+    once per process), with `env` for its environment; returns the JSON of its last line of
+    output. A failed run raises RuntimeError with the end of its stderr."""
+    done = subprocess.run([sys.executable, "-m", f"experiments.{script}", *argv], env=env,
+                          capture_output=True, text=True, check=False)  # fmt: skip
+    if done.returncode != 0:
+        raise RuntimeError(f"{script} {' '.join(argv)} failed:\n{done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def load_average() -> list[float] | None:

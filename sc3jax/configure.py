@@ -7,8 +7,12 @@ import os
 from pathlib import Path
 
 #: Single-threaded Eigen: the loop's tiny batched matrix products run several times
-#: faster on CPU than with Eigen's intra-op threads (README "Performance").
-CPU_FLAGS = ("--xla_cpu_multi_thread_eigen=false",)
+#: faster on CPU than with Eigen's intra-op threads (README "Performance"). No YNNPACK
+#: fusions (an empty list of fusion types; jaxlib 0.9.2 and 0.10.2 know the flag): with
+#: them, XLA:CPU ran the K = 10 APG trainer about half as fast, and with two host devices
+#: its memory grew without bound while it ran (`experiments/bench_xla_cpu.py`).
+YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
+CPU_FLAGS = ("--xla_cpu_multi_thread_eigen=false", YNN_OFF)
 
 
 def configure_cpu(devices: int | None = None) -> str:

@@ -6,11 +6,15 @@ import os
 import pytest
 
 import sc3jax
-from sc3jax.configure import CPU_FLAGS
+from sc3jax.configure import CPU_FLAGS, YNN_OFF
 
 
 def test_suite_runs_configured():
-    assert "--xla_cpu_multi_thread_eigen=false" in os.environ["XLA_FLAGS"].split()
+    """The whole suite runs with the flags, so a jaxlib that did not know one (XLA aborts
+    on an unknown flag) fails every test."""
+    flags = os.environ["XLA_FLAGS"].split()
+    assert "--xla_cpu_multi_thread_eigen=false" in flags
+    assert YNN_OFF in flags
 
 
 def test_adds_its_flags_once(monkeypatch):
@@ -25,7 +29,7 @@ def test_adds_its_flags_once(monkeypatch):
 def test_user_flags_win(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true --xla_dump_to=/tmp/x")
     flags = sc3jax.configure_cpu(devices=2).split()
-    assert flags == ["--xla_cpu_multi_thread_eigen=true", "--xla_dump_to=/tmp/x",
+    assert flags == ["--xla_cpu_multi_thread_eigen=true", "--xla_dump_to=/tmp/x", YNN_OFF,
                      "--xla_force_host_platform_device_count=2"]  # fmt: skip
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
     assert "--xla_force_host_platform_device_count=8" in sc3jax.configure_cpu(devices=2)

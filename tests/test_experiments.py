@@ -39,7 +39,8 @@ MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGUR
            "convergence", "scheduling", "algorithms", "reproduce", "bench_ppo",
            "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
            "transfer", "profile_floor", "bench_evaluate", "best_learned",
-           "apg_ablation", "bench_batch_of_one", "planner_sizing", "prior_floor")  # fmt: skip
+           "apg_ablation", "bench_batch_of_one", "planner_sizing", "prior_floor",
+           "bench_xla_cpu")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -464,6 +465,19 @@ def test_bench_batch_of_one_times_both_programs_and_they_agree(tmp_path, monkeyp
     assert json.loads((tmp_path / "bench_batch_of_one.json").read_text())["devices"] >= 1
 
 
+@pytest.mark.slow  # two interpreters, each compiling a sweep chunk
+def test_bench_xla_cpu_runs_both_settings_and_they_agree(tmp_path):
+    payload = importlib.import_module("experiments.bench_xla_cpu").main(
+        ["--system", "paper", "--points", "40", "50", "--seeds", "1", "--episodes", "4",
+         "--out", str(tmp_path), "--variant", '{"total_steps": 256, "num_envs": 8}']
+    )  # fmt: skip
+    on, off = payload["results"]["ynn_fusions_on"], payload["results"]["ynn_fusions_off"]
+    assert "ynn_fusion_type" not in on["xla_flags"] and off["xla_flags"].endswith("type=")
+    assert len(on["seconds"]) == len(off["resident_gb"]) == 2
+    assert payload["max_relative_gap"] < 1e-4  # the same chunk, fused otherwise
+    assert json.loads((tmp_path / "bench_xla_cpu.json").read_text())["speedup"] > 0
+
+
 def test_planner_sizing_pairs_every_spec_with_the_versus_scheme(tmp_path):
     """At K = 10 against equal (evaluated first, so its own difference is 0): `full` (every
     sensor the whole budget: a reference over the budget) costs less on the same draws, and the
@@ -622,7 +636,12 @@ def test_cached_references_are_read_back_and_a_tampered_file_recomputed(tmp_path
      ("prior_floor", ["--floors", "1e-4", "0"], "--floors"),
      ("prior_floor", ["--floors", "1e-50"], "--floors"),  # 0 in float32
      ("prior_floor", ["--episodes", "1"], "--episodes"),
-     ("bench_batch_of_one", ["--variant", '{"hiden": 8}'], """--variant '{"hiden": 8}'""")],
+     ("bench_batch_of_one", ["--variant", '{"hiden": 8}'], """--variant '{"hiden": 8}'"""),
+     ("bench_xla_cpu", ["--points", "75", "-5"], "--points"),
+     ("bench_xla_cpu", ["--points", "1e40"], "--points"),  # not a float32
+     ("bench_xla_cpu", ["--seeds", "0"], "--seeds"),
+     ("bench_xla_cpu", ["--calls", "0"], "--calls"),
+     ("bench_xla_cpu", ["--variant", '{"hiden": 8}'], """--variant '{"hiden": 8}'""")],
 )  # fmt: skip
 def test_scripts_refuse_bad_flags(capsys, script, argv, flag):
     """Bad sizes exit with status 2 and one line naming the flag, before any training."""
