@@ -8,9 +8,10 @@ from pathlib import Path
 
 #: Single-threaded Eigen: the loop's tiny batched matrix products run several times
 #: faster on CPU than with Eigen's intra-op threads (README "Performance"). No YNNPACK
-#: fusions (an empty list of fusion types; jaxlib 0.9.2 and 0.10.2 know the flag): with
-#: them, XLA:CPU ran the K = 10 APG trainer about half as fast, and with two host devices
-#: its memory grew without bound while it ran (`experiments/bench_xla_cpu.py`).
+#: fusions (an empty list of fusion types; jaxlib 0.10.2 runs with it, 0.9.2's library
+#: names it): with them, a chunk of the K = 10 figure (APG training and evaluation) ran
+#: about half as fast, and on two host devices its memory grew without bound while it
+#: ran (`experiments/bench_xla_cpu.py`).
 YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
 CPU_FLAGS = ("--xla_cpu_multi_thread_eigen=false", YNN_OFF)
 
