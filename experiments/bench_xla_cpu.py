@@ -13,10 +13,10 @@ trained and evaluated on `--episodes` episodes in one sharded program.
 
 Each interpreter runs the chunk `--calls` times: the first call compiles, later ones find
 the compiled program in JAX's cache (measured: 33-57 % less time). Printed and written
-(bench_xla_cpu.json in DIR, default runs/bench_xla_cpu): per setting the seconds of each call and the resident memory after
-each (its growth from call to call is memory that the runs did not give back), and the
-largest relative difference of the points' mean costs between the settings (float32
-rounding of differently fused operations).
+(bench_xla_cpu.json in DIR, default runs/bench_xla_cpu): per setting the seconds of each
+call and the resident memory after each (its growth from call to call is memory that the
+runs did not give back), and the largest relative difference of the points' mean costs
+between the settings (float32 rounding of differently fused operations).
 """
 
 from __future__ import annotations
