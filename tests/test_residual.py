@@ -236,12 +236,13 @@ def test_prior_settings_are_checked():
 
 def test_floor_preset_is_the_configuration_measured():
     """Preset mpc_residual_floor is field for field the config of the K = 10 runs the README
-    reports for it (their JSON in docs/results), the progress line aside."""
+    reports for it (their JSON in docs/results; the run's base, its first variant), the
+    progress line aside."""
     results = Path(__file__).parents[1] / "docs" / "results"
     measured = sorted(results.glob("apg_ablation_k10_*_mpc_residual_keyed_floor1e-7_*.json"))
-    assert len(measured) >= 19
+    assert len(measured) >= 22
     preset = dataclasses.asdict(agents.make_config("apg", "mpc_residual_floor"))
     for path in measured:
-        (variant,) = json.loads(path.read_text())["variants"]
+        variant = json.loads(path.read_text())["variants"][0]
         recorded = {**variant["config"], "progress_every": preset["progress_every"]}
         assert {k: preset[k] for k in recorded} == recorded, path.name

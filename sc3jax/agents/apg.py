@@ -119,9 +119,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "mpc_residual_floor": {**_MPC_RESIDUAL, "prior_key": "scheme", "prior_floor": 1e-7},
 }
 #: From this many sensors on, `sc3jax train` trains "mpc_residual_floor" by default: at
-#: K = n = 10 the network alone ("best") ties mpc, this correction of mpc beats it with
-#: 3/3 seeds at 10, 20, 50, 75, 100, 150 and 200 kHz (README "The best learned allocator"). Its
+#: K = n = 10 the network alone ("best") ties mpc at 75–200 kHz, this correction of mpc
+#: beats it with 3/3 seeds at all 8 budgets of the K = 10 figure, 10–200 kHz (README "The
+#: best learned allocator"; at 30 kHz "best" beats the correction, 3/3). Its
 #: training plans with mpc in every cycle, so it takes longer, the more so the more sensors.
+#: Only K = 4 and K = 10 were measured; where between them the better preset changes is not.
 MANY_SENSORS = 10
 #: Largest `APGConfig.prior_floor`: a floor at the equal share of 100 sensors.
 MAX_PRIOR_FLOOR = 1e-2
@@ -135,10 +137,10 @@ def measured_best_preset(scenario: Scenario) -> str:
 
     Returns:
       "best" below `MANY_SENSORS` sensors, where it beats greedy and mpc at every
-      paper point measured (K = 3); "mpc_residual_floor" from there on (measured at
-      K = n = 10: it beats both with 3/3 seeds at 10, 20, 50, 75, 100, 150 and 200 kHz, where
-      "mpc_residual" ties mpc at 200 kHz and "mpc_residual_keyed" for 2 of 3 seeds at
-      150 kHz)."""
+      paper point measured (K = 4); "mpc_residual_floor" from there on (measured at
+      K = n = 10: it beats both with 3/3 seeds at 10, 20, 30, 50, 75, 100, 150 and
+      200 kHz, where "mpc_residual" ties mpc at 200 kHz, "mpc_residual_keyed" for 2 of 3
+      seeds at 150 kHz and "best" at 75-200 kHz; "best" beats it at 30 kHz)."""
     return "mpc_residual_floor" if scenario.num_sensors >= MANY_SENSORS else "best"
 
 
