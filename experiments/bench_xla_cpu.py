@@ -32,17 +32,17 @@ import numpy as np
 
 from experiments import setup
 from experiments.apg_ablation import parse_variant
-from sc3jax.configure import YNN_OFF
+from sc3jax.configure import CPU_FLAGS, YNN_OFF
 from sc3jax.loop.scenario import SYSTEMS, paper_scenario
 
 NAME = "bench_xla_cpu"
 #: The figure's K = 10 preset, 2 gradient steps of 32 environments x 16 cycles.
 DEFAULT_VARIANT = '{"total_steps": 1024}'
 DEVICES = 2
-#: XLA_FLAGS of each setting, whole: the child does not call configure_cpu, which would
-#: add YNN_OFF to the first.
+#: XLA_FLAGS of each setting, whole: configure_cpu's other flags and the devices (the
+#: child does not call configure_cpu, which would add YNN_OFF to the first).
 _COMMON = (
-    "--xla_cpu_multi_thread_eigen=false",
+    *(flag for flag in CPU_FLAGS if flag != YNN_OFF),
     f"--xla_force_host_platform_device_count={DEVICES}",
 )
 SETTINGS = {"ynn_fusions_on": _COMMON, "ynn_fusions_off": (*_COMMON, YNN_OFF)}
@@ -84,11 +84,12 @@ def _child(args: argparse.Namespace) -> dict[str, Any]:
     """One setting: the timed calls in this interpreter (XLA_FLAGS set whole by the parent)."""
     import tempfile
 
-    from sc3jax.agents import apg
+    from sc3jax import agents
     from sc3jax.evaluation.sweep import Grid, drl_runner, run_sweep
 
     scenario = paper_scenario(system=args.system, B_max=args.points[0] * 1e3)
-    config = apg.APGConfig(**{**apg.PRESETS[apg.measured_best_preset(scenario)], **args.fields})
+    preset = agents.apg.measured_best_preset(scenario)
+    config = agents.make_config("apg", preset, **args.fields)
     grid = Grid(axes={"B_max": tuple(b * 1e3 for b in args.points)}, system=args.system)
     trainer = drl_runner(config, seeds=args.seeds, episodes=args.episodes, name="apg")
     seconds, resident, rows = [], [], []
