@@ -3,6 +3,7 @@
     python -m experiments.apg_ablation [--quick] [--out DIR] [--seed 0] [--train-seed N]
         [--system k10] [--b-max KHZ (100)] [--variant JSON ...] [--seeds 4]
         [--episodes 1000] [--references greedy] [--reference-cache DIR]
+        [--validation-episodes E (0: none)] [--num-sensors K] [--num-states N]
 
 Each `--variant` is a JSON object of `APGConfig` fields over the preset `best` (`{}` is
 the default agent itself, what `sc3jax train` trains); the first variant is the base.
@@ -17,6 +18,13 @@ and seed: the cost, the paired difference to the base agent of the same seed (th
 training key, so the settings are the only difference) and to each reference; per
 variant, the paired difference of its seed-averaged agent to the base's (mean over seeds
 per episode).
+With `--validation-episodes E` every agent is also evaluated on E episodes of key
+`--seed` + 2 (neither a training nor the evaluation key), and the variants are selected
+among as `sc3jax train --select` does (`evaluation.selection`: the base kept unless
+another beats it there), once on the seeds pooled and once per seed; the JSON's
+"selection" holds both, with every candidate's validation cost.
+`--num-sensors` / `--num-states` size the built-in system as `sc3jax evaluate`'s do
+(the paper's 4-state plant read by K sensors, sensor k reading state k mod 4).
 Default variants: the base, hidden 128, window 32 with twice the env steps (the same
 gradient steps, each seeing twice as far ahead), `anneal_lr`, and learning rate 2e-3.
 Writes apg_ablation.{csv,json} to DIR (runs/apg_ablation).
@@ -60,6 +68,13 @@ def _parse(argv: Sequence[str] | None):
                             "evaluation key stays --seed + 1)")  # fmt: skip
         for name in FULL:
             p.add_argument("--" + name, type=int, default=None)
+        p.add_argument("--num-sensors", type=int, default=None, metavar="K",
+                       help="sensors of the built-in system (default: its own)")  # fmt: skip
+        p.add_argument("--num-states", type=int, default=None, metavar="N",
+                       help="states of the built-in system (default: its own)")  # fmt: skip
+        p.add_argument("--validation-episodes", type=int, default=0, metavar="E",
+                       help="also select among the variants on E episodes of key --seed + 2 "
+                            "(0: no selection)")  # fmt: skip
 
     args = setup.parse_args(__doc__.splitlines()[0], argv, add, name=NAME)
     for name, value in (QUICK if args.quick else FULL).items():
@@ -68,11 +83,16 @@ def _parse(argv: Sequence[str] | None):
         low = 2 if name == "episodes" else 1
         if getattr(args, name) < low:
             setup.usage_error(NAME, f"--{name}: must be >= {low}")
+    if args.validation_episodes == 1 or args.validation_episodes < 0:
+        setup.usage_error(NAME, "--validation-episodes: must be 0 (none) or >= 2")
     args.train_seed = args.seed if args.train_seed is None else args.train_seed
     point = QUICK_POINT if args.quick else FULL_POINT
     args.system = args.system or point["system"]
     args.b_max = point["b_max"] if args.b_max is None else args.b_max
-    args.grid = one_point_grid(args.system, args.b_max)
+    sizes = {name: getattr(args, name) for name in ("num_sensors", "num_states")
+             if getattr(args, name) is not None}  # fmt: skip
+    _check_sizes(args.system, sizes)
+    args.grid = one_point_grid(args.system, args.b_max, sizes=sizes)
     _check_references(args.references)
     sweeps.check_reference_cache(NAME, args.reference_cache)
     texts = args.variant or (QUICK_VARIANTS if args.quick else DEFAULT_VARIANTS)
@@ -87,15 +107,17 @@ def _parse(argv: Sequence[str] | None):
 BUDGET_UNITS = {"Hz": 1.0, "kHz": 1e3}
 
 
-def one_point_grid(system: str, b_max: float, script: str = NAME, unit: str = "kHz"):
-    """The one-point grid (--system, --b-max in `unit`), checked as a sweep's axis is; a
-    bad value is `script`'s usage error."""
+def one_point_grid(system: str, b_max: float, script: str = NAME, unit: str = "kHz",
+                   sizes: dict[str, int] | None = None):  # fmt: skip
+    """The one-point grid (--system, --b-max in `unit`, the system's `sizes`), checked as
+    a sweep's axis is; a bad value is `script`'s usage error."""
     from sc3jax.evaluation.sweep import Grid
 
     if not 0 < b_max < float("inf"):
         setup.usage_error(script, f"--b-max: must be a finite number of {unit} > 0, got {b_max}")
     try:
-        return Grid(axes={"B_max": (b_max * BUDGET_UNITS[unit],)}, system=system)
+        return Grid(axes={"B_max": (b_max * BUDGET_UNITS[unit],)}, system=system,
+                    overrides=dict(sizes or {}))  # fmt: skip
     except ValueError as err:
         setup.usage_error(script, f"--b-max: {err}")
 
@@ -108,6 +130,18 @@ def one_point_scenario(grid, script: str = NAME):
         return grid.scenario(point)
     except ValueError as err:
         setup.usage_error(script, f"--b-max: {err}")
+
+
+def _check_sizes(system: str, sizes: dict[str, int]) -> None:
+    """--num-sensors / --num-states: a system the built-in scenario can be sized to, else
+    the usage error naming them (before anything compiles)."""
+    from sc3jax.loop.scenario import paper_scenario
+
+    try:
+        paper_scenario(system=system, **sizes)
+    except (TypeError, ValueError) as err:
+        flag = "--num-states" if str(err).startswith("num_states") else "--num-sensors"
+        setup.usage_error(NAME, f"{flag}: {err}")
 
 
 def _check_references(names: Sequence[str]) -> None:
@@ -170,6 +204,24 @@ def _seed_rows(
     return rows
 
 
+def _selections(validation: dict[str, list], seed: int, episodes: int) -> dict[str, Any]:
+    """`select_candidate` among the variants (the base first) on their validation
+    evaluations: the seeds pooled, and each seed alone (what a one-seed `sc3jax train
+    --select` run keeps); printed and returned as a JSON record."""
+    from sc3jax.evaluation.selection import select_candidate
+
+    pooled_choice = select_candidate(validation)
+    seeds = len(next(iter(validation.values())))
+    per_seed = [select_candidate({label: [results[i]] for label, results in validation.items()})
+                for i in range(seeds)]  # fmt: skip
+    print(f"seeds pooled: {pooled_choice.summary_line()}")
+    for i, choice in enumerate(per_seed):
+        print(f"seed {i}: {choice.summary_line()}")
+    return {"validation_seed": seed, "validation_episodes": episodes,
+            "pooled": pooled_choice.to_dict(),
+            "per_seed": [choice.to_dict() for choice in per_seed]}  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = _parse(argv)
     setup.configure_cpu()  # one device per core: `train_many` shards the agents over them
@@ -180,6 +232,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     from sc3jax import agents
     from sc3jax.evaluation import evaluate, pooled
     from sc3jax.evaluation.evaluate import paired_difference
+    from sc3jax.evaluation.selection import validate_candidates
 
     clock = setup.RunClock()
     out = setup.out_dir(args, NAME)
@@ -190,14 +243,20 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                                           args.episodes, cache)  # fmt: skip
     print(f"references {', '.join(refs)}: {'read back from' if read else 'written to'} {cache}")
     keys = jax.random.split(jax.random.key(args.train_seed), args.seeds)
-    rows, base, summary = [], None, []
+    validation_seed = args.seed + 2  # the selection's episodes: no agent trains on them
+    rows, base, summary, validation = [], None, [], {}
     for fields, config in args.variants:
         label = _label(fields)
         with setup.Timer() as timer:
             states, metrics = agents.train_many(keys, scenario, config)
             jax.block_until_ready(metrics)
+        schemes = agents.seed_schemes(states, config, "apg")
         results = [evaluate(scenario, scheme, eval_key, args.episodes, split_episodes=True)
-                   for scheme in agents.seed_schemes(states, config, "apg")]  # fmt: skip
+                   for scheme in schemes]  # fmt: skip
+        if args.validation_episodes:
+            validation_key = jax.random.key(validation_seed)
+            validation.update(validate_candidates(scenario, {label: schemes}, validation_key,
+                                                  args.validation_episodes, True))  # fmt: skip
         if base is None:
             base = results
         rows += _seed_rows(label, results, base, refs, args.train_seed)
@@ -218,6 +277,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     payload = {"rows": rows, "variants": summary, "run": clock.info(args.quick, budget),
                "scenario": scenario.to_dict(), "seed": args.seed,
                "train_seed": args.train_seed}  # fmt: skip
+    if validation:
+        payload["selection"] = _selections(validation, validation_seed, args.validation_episodes)
     setup.write_json(paths["json"], payload)
     print(f"wrote {paths['csv']} and {paths['json']} in {clock.seconds():.0f} s")
     return payload

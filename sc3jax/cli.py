@@ -285,6 +285,11 @@ def _agent_config(args: argparse.Namespace, scenario: Any = None) -> Any:
     spec = agents.get_agent(args.algo)
     if args.preset is None:
         args.preset = spec.default_preset_for(scenario)
+    return _config_of(args, spec, args.preset)
+
+
+def _config_of(args: argparse.Namespace, spec: Any, preset: str) -> Any:
+    """Agent `spec`'s config: its defaults, `preset`, then every given field flag."""
     fields = {f.name for f in dataclasses.fields(spec.config_type)}
     given = {k[len(_FIELD_DEST):]: v for k, v in vars(args).items()
              if k.startswith(_FIELD_DEST) and v is not None}  # fmt: skip
@@ -293,7 +298,36 @@ def _agent_config(args: argparse.Namespace, scenario: Any = None) -> Any:
             flag = "--" + name.replace("_", "-")
             raise ValueError(f"{flag}: not a setting of agent {spec.name!r} (--algo); "
                              f"its settings are {sorted(fields)}")  # fmt: skip
-    return agents.make_config(args.algo, args.preset, **given)
+    return agents.make_config(spec.name, preset, **given)
+
+
+def _candidate_configs(args: argparse.Namespace, scenario: Any) -> dict[str, Any]:
+    """preset -> config of every agent preset a train run trains (`evaluation.selection`):
+    --select's presets, else --preset alone, else `AgentSpec.default_candidates_for`
+    (APG from `agents.apg.MANY_SENSORS` sensors on: mpc_residual_floor, then best). The
+    field flags apply to each. Leaves --preset set where there is one candidate and
+    --select where there are several (what run.json writes out)."""
+    _resolve_agent(args)
+    spec = agents.get_agent(args.algo)
+    if args.select and args.preset is not None:
+        raise ValueError("--select: give it or --preset, not both")
+    presets = args.select or ([args.preset] if args.preset is not None
+                              else list(spec.default_candidates_for(scenario)))  # fmt: skip
+    if len(set(presets)) < len(presets):
+        raise ValueError(f"--select: name each preset once, got {presets}")
+    for preset in presets:
+        if preset not in spec.presets:
+            raise ValueError(f"--select: agent {spec.name!r} has presets "
+                             f"{list(spec.presets)}, got {preset!r}")  # fmt: skip
+    configs = {preset: _config_of(args, spec, preset) for preset in presets}
+    if len(set(configs.values())) < len(configs):
+        raise ValueError(f"--select: presets {presets} give the same config with these "
+                         "flags; each candidate must differ")  # fmt: skip
+    if len(configs) == 1:
+        args.preset, args.select = presets[0], None
+    else:
+        args.preset, args.select = None, presets
+    return configs
 
 
 #: The run settings `train --resume DIR` reads back (the original command line).
@@ -302,7 +336,10 @@ RUN_FILE = "run.json"
 #: or event file is mistaken for the new run's).
 TRAIN_OUTPUTS = ("checkpoints", "tensorboard", "wandb", "best", "best.new", "best.old",
                  "checkpoint", "metrics.csv", "learning_curve.png", "evaluation.json",
-                 RUN_FILE)  # fmt: skip
+                 "candidates", "selection.json", RUN_FILE)  # fmt: skip
+#: Where a run with several candidate presets trains each (DIR/candidates/PRESET/, a
+#: train run's checkpoints/, tensorboard/, best/ and checkpoint/ of its own).
+CANDIDATES = "candidates"
 
 
 def _resolve_agent(args: argparse.Namespace) -> None:
@@ -376,9 +413,10 @@ def _fresh_run_dir(args: argparse.Namespace) -> Path:
         elif target.exists():
             target.unlink()
     out.mkdir(parents=True, exist_ok=True)
-    # the agent and preset written out, so that a later change of the defaults cannot
+    # the agent and preset(s) written out, so that a later change of the defaults cannot
     # change what --resume continues
-    argv = [*_without_machine_flags(args.argv), "--algo", args.algo, "--preset", args.preset]
+    chosen = ["--select", *args.select] if args.select else ["--preset", args.preset]
+    argv = [*_without_machine_flags(args.argv), "--algo", args.algo, *chosen]
     write_atomic(out / RUN_FILE, json_text({"argv": argv, "versions": versions()}))
     return out
 
@@ -402,23 +440,35 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ValueError(f"--seeds: must be >= 1, got {args.seeds}")
     scenario = _scenario(args)
-    config = _agent_config(args, scenario)
+    configs = _candidate_configs(args, scenario)
     check_episodes(args.episodes, scenario)
+    _check_validation(args, scenario, len(configs))
     plan = _segment_plan(args)
     seed_names = [f"drl_seed{i}" for i in range(args.seeds)]
     args.paired_vs = _paired_name(args.paired_vs, ["drl", *seed_names, *args.baselines])
     out = Path(args.out) if resume else _fresh_run_dir(args)
     keys = jax.random.split(jax.random.key(args.seed), args.seeds)
+    progress = None if args.quiet else print
     start = time.perf_counter()
-    run = train_in_segments(out, keys, scenario, config, plan, resume=resume,
-                            progress=None if args.quiet else print)  # fmt: skip
-    states, metrics = run.states, run.metrics
+    runs = {}
+    for preset, candidate in configs.items():
+        run_dir = out / CANDIDATES / preset if len(configs) > 1 else out
+        if len(configs) > 1 and progress is not None and devices.is_primary():
+            print(f"candidate {preset}: training in {run_dir}/")
+        runs[preset] = train_in_segments(run_dir, keys, scenario, candidate, plan,
+                                         resume=resume, progress=progress)  # fmt: skip
     train_seconds = time.perf_counter() - start
     if not devices.is_primary():
         return 0  # process 0 evaluates the agents and writes the results
+    selection = _select(args, out, scenario, configs, runs) if len(configs) > 1 else None
+    preset = selection.chosen if selection else args.preset
+    config, run = configs[preset], runs[preset]
+    states, metrics = run.states, run.metrics
     resumed = f", resumed after {run.resumed_from} records" if resume else ""
-    print(f"trained {args.seeds} {args.algo} agent(s), {config.total_steps} steps each, in "
-          f"{train_seconds:.1f} s (compile included{resumed})")  # fmt: skip
+    trained = (f"agent(s) of each of {len(configs)} presets, kept {preset}: {config.total_steps}"
+               if selection else f"agent(s), {config.total_steps}")  # fmt: skip
+    print(f"trained {args.seeds} {args.algo} {trained} steps each, in {train_seconds:.1f} s "
+          f"(compile included{resumed})")  # fmt: skip
     checkpoint.save(out / "checkpoint", states, config, scenario)
     _write_metrics_csv(out / "metrics.csv", metrics, run.curve)
 
@@ -430,13 +480,16 @@ def cmd_train(args: argparse.Namespace) -> int:
                           name=n) for n in args.baselines]  # fmt: skip
     results = [pooled("drl", seeds), *seeds, *baselines]
     _plot_learning_curve(out / "learning_curve.png", metrics, baselines, args.algo, run.curve)
-    title = (f"{args.algo} ({args.preset}), B_max = {float(scenario.B_max) / 1e3:g} kHz, "
+    kept = f"{preset}, kept of {', '.join(configs)}" if selection else preset
+    title = (f"{args.algo} ({kept}), B_max = {float(scenario.B_max) / 1e3:g} kHz, "
              f"{args.episodes} evaluation episodes x {scenario.horizon} cycles "
              f"(eval seed {args.eval_seed})")  # fmt: skip
     reference = _reference(results, args.paired_vs)
     print(format_table(results, title, reference))
     run_config = {"command": "train", "agent": args.algo,
-                  "agent_config": dataclasses.asdict(config), "preset": args.preset,
+                  "agent_config": dataclasses.asdict(config), "preset": preset,
+                  "selection": selection.to_dict() if selection else None,
+                  "validation_seed": args.validation_seed if selection else None,
                   "seeds": args.seeds, "seed": args.seed,
                   "eval_seed": args.eval_seed, "episodes": args.episodes,
                   "train_seconds": train_seconds, "scenario_file": args.scenario,
@@ -447,11 +500,54 @@ def cmd_train(args: argparse.Namespace) -> int:
                   "paired_vs": reference.scheme if reference else None}  # fmt: skip
     _write_json(str(out / "evaluation.json"), run_config, scenario, results, reference)
     best = "best/, " if run.best_records is not None else ""
-    print(
-        f"wrote {out}/: checkpoint/, {best}checkpoints/, tensorboard/, metrics.csv, "
-        "learning_curve.png, evaluation.json"
-    )
+    trained_in = f"{best}checkpoints/, tensorboard/, "
+    if selection:
+        trained_in = f"{CANDIDATES}/<preset>/ ({trained_in}checkpoint/), selection.json, "
+    print(f"wrote {out}/: checkpoint/, {trained_in}metrics.csv, learning_curve.png, "
+          "evaluation.json")  # fmt: skip
     return 0
+
+
+def _check_validation(args: argparse.Namespace, scenario: Any, candidates: int) -> None:
+    """--validation-episodes and --validation-seed (default --eval-seed + 1), checked
+    before anything trains: selection needs episodes no reported evaluation uses."""
+    from sc3jax.evaluation.evaluate import check_episodes
+
+    if args.validation_seed is None:  # the next seed, the one before at the range's end
+        last = args.eval_seed == SEED_RANGE[1]
+        args.validation_seed = args.eval_seed - 1 if last else args.eval_seed + 1
+    if candidates < 2:
+        return
+    if args.validation_seed == args.eval_seed:
+        raise ValueError(f"--validation-seed: must differ from --eval-seed ({args.eval_seed}); "
+                         "the choice would be fitted to the reported episodes")  # fmt: skip
+    try:
+        check_episodes(args.validation_episodes, scenario)
+    except ValueError as err:
+        raise ValueError(f"--validation-episodes: {err}") from None
+
+
+def _select(args: argparse.Namespace, out: Path, scenario: Any, configs: dict[str, Any],
+            runs: dict[str, Any]) -> Any:  # fmt: skip
+    """Save every candidate's agents in DIR/candidates/PRESET/checkpoint, evaluate them on
+    --validation-episodes episodes of --validation-seed and keep one
+    (`evaluation.selection`); writes DIR/selection.json and prints the choice."""
+    from sc3jax.agents import checkpoint
+    from sc3jax.evaluation.selection import select_candidate, validate_candidates
+
+    schemes = {}
+    for preset, config in configs.items():
+        checkpoint.save(out / CANDIDATES / preset / "checkpoint", runs[preset].states, config,
+                        scenario)  # fmt: skip
+        schemes[preset] = agents.seed_schemes(runs[preset].states, config)
+    key = jax.random.PRNGKey(args.validation_seed)
+    selection = select_candidate(validate_candidates(scenario, schemes, key,
+                                                     args.validation_episodes))  # fmt: skip
+    record = {**selection.to_dict(), "validation_seed": args.validation_seed,
+              "validation_episodes": args.validation_episodes, "versions": versions()}  # fmt: skip
+    write_atomic(out / "selection.json", json_text(record))
+    print(selection.summary_line())
+    return selection
 
 
 def _with_agents(name: str, trained: tuple) -> Any:
@@ -632,7 +728,8 @@ def _add_agent_args(p: argparse.ArgumentParser) -> None:
                         "mpc_residual_keyed = mpc's planned on the cycle's key, "
                         "mpc_residual_floor = that at learning rate 1e-3, prior floor "
                         "1e-7) (default: the agent's own: ppo, sac, td3 tuned; apg best, from "
-                        f"{agents.apg.MANY_SENSORS} sensors on mpc_residual_floor)")  # fmt: skip
+                        f"{agents.apg.MANY_SENSORS} sensors on mpc_residual_floor, with best "
+                        "trained beside it as for --select)")  # fmt: skip
     group = p.add_argument_group("agent settings (each applies to the agents named)")
     owners: dict[str, list[tuple[str, Any]]] = {}
     for spec in agents.AGENTS.values():
@@ -766,6 +863,17 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--episodes", type=int, default=1000,
                     help="evaluation episodes (default: %(default)s)")  # fmt: skip
     tr.add_argument("--eval-seed", type=int, default=0, help="default: %(default)s")
+    tr.add_argument("--select", nargs="+", metavar="PRESET",
+                    help="train each preset of --algo and keep the first unless another "
+                         "beats it on validation episodes (paired 95%% CI below 0); "
+                         "default with neither this nor --preset: the agent's candidates "
+                         f"for the scenario (apg from {agents.apg.MANY_SENSORS} sensors on: "
+                         "mpc_residual_floor, best)")  # fmt: skip
+    tr.add_argument("--validation-episodes", type=int, default=1000, metavar="E",
+                    help="episodes per agent that --select judges on "
+                         "(default: %(default)s)")  # fmt: skip
+    tr.add_argument("--validation-seed", type=int, default=None, metavar="S",
+                    help="their key, never --eval-seed (default: --eval-seed + 1)")  # fmt: skip
     _add_list_arg(tr, "--baselines", schemes, "schemes evaluated beside the agents")
     tr.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_paired_arg(tr)
@@ -820,7 +928,8 @@ def build_parser() -> argparse.ArgumentParser:
 #: Seeds are 64-bit signed integers (jax.random.key's range); the scenario seed seeds
 #: NumPy, which takes non-negative ones.
 SEED_RANGE = (-(2**63), 2**63 - 1)
-_SEED_LOW = {"seed": SEED_RANGE[0], "eval_seed": SEED_RANGE[0], "scenario_seed": 0}
+_SEED_LOW = {"seed": SEED_RANGE[0], "eval_seed": SEED_RANGE[0],
+             "validation_seed": SEED_RANGE[0], "scenario_seed": 0}  # fmt: skip
 
 
 def seed_range_problem(value: object, low: int = SEED_RANGE[0]) -> str:

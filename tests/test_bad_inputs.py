@@ -479,6 +479,34 @@ CASES: list[tuple[str, str, Argv, str]] = [
         _apg("--preset", "mpc_residual", "--prior-key", "fresh"),
         "APGConfig.prior_key: must be one of ('fixed', 'observation', 'scheme')",
     ),
+    # ---- selection among presets (`train --select`)
+    ("agent", "select-twice", _apg("--select", "best", "best"), "--select: name each preset once"),
+    (
+        "agent",
+        "select-and-preset",
+        _apg("--select", "best", "tokens", "--preset", "best"),
+        "--select: give it or --preset, not both",
+    ),
+    ("agent", "select-unknown", _apg("--select", "best", "bogus"), "--select: agent 'apg' has"),
+    (
+        "agent",
+        "select-equal-configs",
+        _apg("--num-envs", "32", "--select", "default", "best"),
+        "give the same config",
+    ),
+    (
+        "value",
+        "validation-seed-is-eval-seed",
+        _apg("--select", "default", "tokens", "--validation-seed", "0"),
+        "--validation-seed: must differ from --eval-seed",
+    ),
+    (
+        "value",
+        "validation-episodes-one",
+        _apg("--select", "default", "tokens", "--validation-episodes", "1"),
+        "--validation-episodes",
+    ),
+    ("value", "validation-seed-beyond-64-bits", _apg("--validation-seed", PI), "--validation-seed"),
     # ---- grid: sweep axes
     ("grid", "no-equals", _sweep("--grid", "B_max"), "--grid: expected NAME=V1,V2"),
     ("grid", "no-name", _sweep("--grid", "=1"), "--grid: expected NAME=V1,V2"),

@@ -544,7 +544,7 @@ def test_apg_ablation_pairs_every_variant_with_the_base_on_common_keys(tmp_path)
     greedy is the difference of the means (every episode finite, the same episodes)."""
     payload = importlib.import_module("experiments.apg_ablation").main(
         ["--quick", "--variant", "{}", "--variant", '{"max_grad_norm": 1.0}', "--variant",
-         '{"window": 4}', "--out", str(tmp_path)]
+         '{"window": 4}', "--validation-episodes", "8", "--out", str(tmp_path)]
     )  # fmt: skip
     rows = {(r["variant"], r["seed"]): r for r in payload["rows"]}
     greedy = payload["run"]["budget"]["references"]["greedy"]["cost_mean"]
@@ -560,6 +560,14 @@ def test_apg_ablation_pairs_every_variant_with_the_base_on_common_keys(tmp_path)
     assert (tmp_path / "apg_ablation.csv").stat().st_size > 0
     assert payload["run"]["budget"]["references_read"] is False  # written for a rerun:
     assert len(list((tmp_path / "references").iterdir())) == 1  # one file for the point
+    # selection on other episodes (key --seed + 2): the base's twin ties it exactly, so it
+    # is never kept; pooled over the seeds and per seed
+    selection = payload["selection"]
+    assert selection["validation_seed"] == 2 and len(selection["per_seed"]) == 2
+    for choice in (selection["pooled"], *selection["per_seed"]):
+        twin = choice["candidates"]["max_grad_norm=1.0"]
+        assert twin["vs_primary_mean"] == 0.0 and twin["vs_primary"] == "ties"
+        assert choice["primary"] == "best" and choice["chosen"] != "max_grad_norm=1.0"
 
 
 def test_best_learned_k10_budgets_replace_the_groups_axes():
@@ -627,6 +635,9 @@ def test_cached_references_are_read_back_and_a_tampered_file_recomputed(tmp_path
      ("apg_ablation", ["--b-max", "1e40"], "--b-max"),  # not a float32
      ("apg_ablation", ["--references", "prescient"], "--references"),
      ("apg_ablation", ["--episodes", "1"], "--episodes"),
+     ("apg_ablation", ["--validation-episodes", "1"], "--validation-episodes"),
+     ("apg_ablation", ["--num-sensors", "0"], "--num-sensors"),
+     ("apg_ablation", ["--num-states", "6"], "--num-states"),  # the paper's plant is 4-state
      ("bench_batch_of_one", ["--b-max", "-5"], "--b-max"),
      ("planner_sizing", ["--versus", "nope"], "--versus"),
      ("planner_sizing", ["--specs", "mpc:H=99"], "--specs"),

@@ -106,7 +106,7 @@ NETWORKS = ("three_path", "tokens")
 #: "mpc_residual_keyed" plans its prior on the cycle's scheme key (fresh paths, mpc's own
 #: in an evaluation) at learning rate 3e-3: it beats mpc at 200 kHz, 3/3, and at 150 kHz
 #: for 1 of 3 (README); "mpc_residual_floor" plans on that key at learning rate 1e-3 with
-#: the prior floor 1e-7 (`sc3jax train`'s agent from `MANY_SENSORS` sensors on, below).
+#: the prior floor 1e-7 (`sc3jax train`'s primary from `MANY_SENSORS` sensors on, below).
 _TOKENS = {"network": "tokens", "normalize_obs": False}
 _MPC_RESIDUAL = {**_TOKENS, "prior": "mpc", "total_steps": 51_200, "num_envs": 32}
 PRESETS: dict[str, dict[str, Any]] = {
@@ -118,7 +118,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "mpc_residual_keyed": {**_MPC_RESIDUAL, "prior_key": "scheme", "learning_rate": 3e-3},
     "mpc_residual_floor": {**_MPC_RESIDUAL, "prior_key": "scheme", "prior_floor": 1e-7},
 }
-#: From this many sensors on, `sc3jax train` trains "mpc_residual_floor" by default: at
+#: From this many sensors on, `sc3jax train` trains "mpc_residual_floor" by default (and
+#: "best" beside it, kept only where it beats it on validation episodes): at
 #: K = n = 10 the network alone ("best") ties mpc at 75–200 kHz, this correction of mpc
 #: beats it with 3/3 seeds at all 8 budgets of the K = 10 figure, 10–200 kHz (README "The
 #: best learned allocator"; at 30 kHz "best" beats the correction, 3/3). Its
@@ -142,6 +143,21 @@ def measured_best_preset(scenario: Scenario) -> str:
       200 kHz, where "mpc_residual" ties mpc at 200 kHz, "mpc_residual_keyed" for 2 of 3
       seeds at 150 kHz and "best" at 75-200 kHz; "best" beats it at 30 kHz)."""
     return "mpc_residual_floor" if scenario.num_sensors >= MANY_SENSORS else "best"
+
+
+def validation_challengers(scenario: Scenario) -> tuple[str, ...]:
+    """The presets `sc3jax train` trains beside `measured_best_preset` when none is named
+    (`AgentSpec.challengers_for`), keeping one only where it beats that preset on
+    validation episodes (`evaluation.selection`).
+
+    Args:
+      scenario: the scenario it trains in.
+
+    Returns:
+      ("best",) from `MANY_SENSORS` sensors on: at K = n = 10 it beats the correction of
+      mpc at 30 kHz (3/3 seeds) and ties it at 50 and 100 kHz, at a tenth of its
+      training time; () below, where "best" itself is the primary."""
+    return ("best",) if scenario.num_sensors >= MANY_SENSORS else ()
 
 
 #: The float fields `train_many` can trace (arithmetic only).
@@ -587,6 +603,7 @@ AGENT = register_agent(
         traceable=TRACEABLE,
         default_preset="best",
         preset_for=measured_best_preset,
+        challengers_for=validation_challengers,
         reads_scenario=lambda config: config.network == "tokens",
         reads_key=lambda config: bool(config.prior) and config.prior_key == "scheme",
     )

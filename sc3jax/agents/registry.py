@@ -57,6 +57,9 @@ class AgentSpec:
       preset_for: scenario -> the preset measured best there, which `sc3jax train`
         uses instead of `default_preset` when none is given (None: `default_preset`
         for every scenario).
+      challengers_for: scenario -> presets `sc3jax train` trains beside that one when
+        none is given, keeping one only where it beats it on validation episodes
+        (`evaluation.selection`; None or () for none).
       reads_scenario: config -> whether the actor also reads the scenario it allocates
         in (the sensor-token network, model §6.4, which serves any number of sensors).
       reads_key: config -> whether the actor also takes the cycle's scheme key (keyword
@@ -76,6 +79,7 @@ class AgentSpec:
     traceable: tuple[str, ...] = ()
     default_preset: str = ""
     preset_for: Callable[[Scenario], str] | None = None
+    challengers_for: Callable[[Scenario], tuple[str, ...]] | None = None
     start_state: Callable[[Array, Scenario, Any], Any] | None = None
     reads_scenario: Callable[[Any], bool] = lambda config: False  # noqa: E731
     reads_key: Callable[[Any], bool] = lambda config: False  # noqa: E731
@@ -86,6 +90,14 @@ class AgentSpec:
         if self.preset_for is None or scenario is None:
             return self.default_preset
         return self.preset_for(scenario)
+
+    def default_candidates_for(self, scenario: Scenario | None) -> tuple[str, ...]:
+        """The presets to train when none is named: `default_preset_for(scenario)` first
+        (the primary), then `challengers_for(scenario)` where the agent has one."""
+        primary = self.default_preset_for(scenario)
+        if self.challengers_for is None or scenario is None:
+            return (primary,)
+        return (primary, *self.challengers_for(scenario))
 
     def act(
         self,

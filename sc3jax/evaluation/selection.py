@@ -1,0 +1,128 @@
+"""Keeping the better of several trained candidates, judged on validation episodes
+(model §7).
+
+A run that trains several presets of one agent (`sc3jax train --select`, and by default
+at `agents.apg.MANY_SENSORS` sensors or more) keeps the first, the *primary* (the preset
+measured best over the most points), unless another *beats* it on validation episodes:
+the paired difference of the seed-averaged agents on common random numbers, with its
+95% CI wholly below 0, the rule behind every "beats" in this project. Demanding a win
+rather than a lower mean keeps the primary where the candidates tie (a coin toss on
+noise would otherwise swap a planner correction that beats mpc for a network that ties
+it). The validation key must be one that neither training nor the reported evaluation
+uses, or the choice would be fitted to the episodes it is judged on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+
+from sc3jax.evaluation.evaluate import EvalResult, PairedDifference, paired_difference, pooled
+from sc3jax.evaluation.evaluate import evaluate as evaluate_scheme
+from sc3jax.loop.scenario import Scenario
+from sc3jax.schemes.registry import BoundScheme
+
+
+@dataclasses.dataclass(frozen=True)
+class Selection:
+    """The outcome of `select_candidate`.
+
+    Attributes:
+      chosen: the candidate kept.
+      primary: the first candidate, kept unless another beats it.
+      validation: every candidate's seeds pooled (`evaluation.pooled`), by name.
+      versus_primary: each other candidate's paired difference to the primary
+        (seed-averaged, per validation episode).
+      eligible: the candidates that could be chosen (no non-finite validation episode
+        and no larger diverged fraction than the primary's).
+    """
+
+    chosen: str
+    primary: str
+    validation: dict[str, EvalResult]
+    versus_primary: dict[str, PairedDifference]
+    eligible: tuple[str, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON record: the choice, each candidate's validation cost and its paired
+        difference to the primary with the verdict."""
+        candidates = {}
+        for name, result in self.validation.items():
+            entry: dict[str, Any] = {
+                **{k: getattr(result, k) for k in ("cost_mean", "cost_ci95", "diverged",
+                                                   "nonfinite", "episodes")},
+                "eligible": name in self.eligible}  # fmt: skip
+            if name in self.versus_primary:
+                diff = self.versus_primary[name]
+                entry.update(vs_primary_mean=diff.diff_mean, vs_primary_ci95=diff.diff_ci95,
+                             vs_primary=diff.verdict)  # fmt: skip
+            candidates[name] = entry
+        return {"chosen": self.chosen, "primary": self.primary, "candidates": candidates}
+
+    def summary_line(self) -> str:
+        """One line for a person: what was kept and on what evidence."""
+        parts = [f"{name} {diff.diff_mean:+.4g} ± {diff.diff_ci95:.2g} ({diff.verdict})"
+                 for name, diff in self.versus_primary.items()]  # fmt: skip
+        return (f"selection on validation episodes: kept {self.chosen}; against "
+                f"{self.primary}: {', '.join(parts)}")  # fmt: skip
+
+
+def select_candidate(validation: Mapping[str, Sequence[EvalResult]]) -> Selection:
+    """Keep the primary (the first candidate) unless another beats it on validation.
+
+    Args:
+      validation: candidate name -> its seeds' evaluations, every one on the same
+        validation key and number of episodes (insertion order: the primary first).
+
+    Returns:
+      The `Selection`: among the eligible candidates whose seed-averaged paired
+      difference to the primary has its 95% CI below 0, the one with the lowest pooled
+      mean; the primary if there is none.
+
+    Raises:
+      ValueError: no candidate, a candidate without evaluations, or evaluations of
+        different episode counts (they would not be paired).
+    """
+    if not validation:
+        raise ValueError("select_candidate: no candidates")
+    counts = {r.episodes for results in validation.values() for r in results}
+    if any(not results for results in validation.values()) or len(counts) != 1:
+        raise ValueError("select_candidate: every candidate needs evaluations on the same "
+                         f"number of validation episodes, got {sorted(counts)}")  # fmt: skip
+    pools = {name: pooled(name, list(results)) for name, results in validation.items()}
+    primary, *challengers = pools
+    versus = {name: paired_difference(pools[name], pools[primary]) for name in challengers}
+    eligible = tuple(name for name in pools
+                     if pools[name].nonfinite == 0
+                     and pools[name].diverged <= pools[primary].diverged)  # fmt: skip
+    winners = [name for name in challengers
+               if name in eligible and versus[name].verdict == "beats"]  # fmt: skip
+    chosen = min(winners, key=lambda name: pools[name].cost_mean) if winners else primary
+    return Selection(chosen, primary, pools, versus, eligible)
+
+
+def validate_candidates(
+    scenario: Scenario,
+    candidates: Mapping[str, Sequence[BoundScheme]],
+    key: jax.Array,
+    episodes: int,
+    split_episodes: bool = False,
+) -> dict[str, list[EvalResult]]:
+    """Evaluate every candidate's seeds on the same validation episodes.
+
+    Args:
+      scenario: the scenario the candidates were trained in.
+      candidates: name -> its trained agents (`agents.seed_schemes`), the primary first.
+      key: the validation key (one no training and no reported evaluation uses).
+      episodes: validation episodes per agent.
+      split_episodes: split the episodes over this process's devices (`evaluate`).
+
+    Returns:
+      name -> one `EvalResult` per agent, the input for `select_candidate`.
+    """
+    return {name: [evaluate_scheme(scenario, agent, key, episodes, split_episodes=split_episodes)
+                   for agent in agents]
+            for name, agents in candidates.items()}  # fmt: skip

@@ -1,0 +1,193 @@
+"""Keeping the better of several trained candidates on validation episodes
+(evaluation.selection, `sc3jax train --select`): the primary stays unless another beats
+it (paired 95% CI below 0), a challenger with non-finite or more diverged episodes is
+never kept, and the CLI's choice is the one an independent re-evaluation of the saved
+candidates makes."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from sc3jax import agents
+from sc3jax.cli import _candidate_configs, _fresh_run_dir, build_parser, main
+from sc3jax.evaluation import EvalResult, evaluate
+from sc3jax.evaluation.evaluate import paired_difference
+from sc3jax.evaluation.selection import select_candidate, validate_candidates
+from sc3jax.loop.scenario import paper_scenario
+
+
+def _result(name: str, costs, diverged: float = 0.0) -> EvalResult:
+    """An evaluation with these per-episode costs (the fields selection reads)."""
+    costs = np.asarray(costs, np.float32)
+    finite = costs[np.isfinite(costs)]
+    return EvalResult(scheme=name, cost_mean=float(finite.mean()),
+                      cost_ci95=float(1.96 * finite.std(ddof=1) / np.sqrt(finite.size)),
+                      state_cost=0.0, input_cost=0.0, throughput=0.0, bandwidth_share=[1.0],
+                      diverged=diverged, nonfinite=float(1 - finite.size / costs.size),
+                      expected_cost=0.0, episodes=costs.size, episode_cost=costs)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    """Per-episode costs of a primary: widely spread, as LQR costs are (common draws)."""
+    return np.random.default_rng(0).gamma(2.0, 0.5, size=400) + 0.5
+
+
+def _shifted(episodes, shift: float, noise: float, seed: int):
+    """The primary's episodes moved by `shift`, plus independent per-episode noise."""
+    return episodes + shift + noise * np.random.default_rng(seed).standard_normal(episodes.size)
+
+
+def test_a_challenger_that_beats_the_primary_is_kept(episodes):
+    validation = {"primary": [_result("p", episodes)],
+                  "better": [_result("b", _shifted(episodes, -0.05, 0.05, 1))]}  # fmt: skip
+    selection = select_candidate(validation)
+    assert selection.chosen == "better" and selection.primary == "primary"
+    diff = selection.versus_primary["better"]
+    assert diff.verdict == "beats" and diff.diff_mean + diff.diff_ci95 < 0
+    assert selection.to_dict()["candidates"]["better"]["vs_primary"] == "beats"
+
+
+def test_a_lower_mean_within_the_noise_keeps_the_primary(episodes):
+    """A tie stays with the primary even where the challenger's mean is lower."""
+    lower = _shifted(episodes, -0.002, 0.2, 2)
+    validation = {"primary": [_result("p", episodes)], "lower": [_result("l", lower)]}
+    selection = select_candidate(validation)
+    assert selection.validation["lower"].cost_mean < selection.validation["primary"].cost_mean
+    assert selection.versus_primary["lower"].verdict == "ties"
+    assert selection.chosen == "primary"
+
+
+def test_of_several_winners_the_lowest_is_kept(episodes):
+    validation = {"primary": [_result("p", episodes)],
+                  "good": [_result("g", _shifted(episodes, -0.03, 0.02, 3))],
+                  "best": [_result("b", _shifted(episodes, -0.06, 0.02, 4))],
+                  "worse": [_result("w", _shifted(episodes, +0.05, 0.02, 5))]}  # fmt: skip
+    selection = select_candidate(validation)
+    assert selection.chosen == "best"
+    assert selection.versus_primary["worse"].verdict == "trails"
+
+
+def test_seeds_are_pooled_per_episode(episodes):
+    """Two seeds that each tie the primary but lead on average over the same episodes: the
+    pooled difference is the mean of theirs, with a narrower CI (the seeds' noise halves)."""
+    seeds = [_result("s0", _shifted(episodes, -0.01, 0.1, 6)),
+             _result("s1", _shifted(episodes, -0.01, 0.1, 7))]  # fmt: skip
+    selection = select_candidate({"primary": [_result("p", episodes)], "seeds": seeds})
+    single = [paired_difference(s, _result("p", episodes)) for s in seeds]
+    pooled_diff = selection.versus_primary["seeds"]
+    np.testing.assert_allclose(pooled_diff.diff_mean, np.mean([d.diff_mean for d in single]),
+                               rtol=1e-5)  # fmt: skip
+    assert pooled_diff.diff_ci95 < min(d.diff_ci95 for d in single)
+    assert selection.validation["seeds"].episodes == 2 * episodes.size
+
+
+def test_a_challenger_with_nonfinite_or_more_diverged_episodes_is_never_kept(episodes):
+    better = _shifted(episodes, -0.05, 0.05, 8)
+    with_nan = better.copy()
+    with_nan[3] = np.nan
+    for challenger, why in ((_result("n", with_nan), "nonfinite"),
+                            (_result("d", better, diverged=0.01), "diverged")):  # fmt: skip
+        selection = select_candidate({"primary": [_result("p", episodes)], why: [challenger]})
+        assert selection.chosen == "primary" and why not in selection.eligible, why
+        assert selection.to_dict()["candidates"][why]["eligible"] is False
+
+
+def test_bad_candidate_sets_are_refused(episodes):
+    with pytest.raises(ValueError, match="no candidates"):
+        select_candidate({})
+    short = _result("s", episodes[:200])
+    with pytest.raises(ValueError, match="same number of validation episodes"):
+        select_candidate({"primary": [_result("p", episodes)], "short": [short]})
+    with pytest.raises(ValueError, match="same number of validation episodes"):
+        select_candidate({"primary": [_result("p", episodes)], "none": []})
+    alone = select_candidate({"primary": [_result("p", episodes)]})
+    assert alone.chosen == "primary" and alone.versus_primary == {}
+
+
+def test_validation_of_registered_schemes_matches_direct_paired_evaluations():
+    """On real evaluations: sensing beats equal at 60 kHz, so it is kept whichever is the
+    primary, and the recorded difference is the one two direct evaluations give."""
+    scenario = paper_scenario(B_max=60e3)
+    key = jax.random.PRNGKey(11)
+    schemes = {"equal": ["equal"], "sensing": ["sensing"]}
+    validation = validate_candidates(scenario, schemes, key, 200)
+    selection = select_candidate(validation)
+    assert selection.chosen == "sensing"
+    direct = paired_difference(evaluate(scenario, "sensing", key, 200),
+                               evaluate(scenario, "equal", key, 200))  # fmt: skip
+    np.testing.assert_allclose(selection.versus_primary["sensing"].diff_mean, direct.diff_mean,
+                               rtol=1e-6)  # fmt: skip
+    flipped = select_candidate({"sensing": validation["sensing"], "equal": validation["equal"]})
+    assert flipped.chosen == "sensing" and flipped.versus_primary["equal"].verdict == "trails"
+
+
+# --------------------------------------------------------------------------- the CLI
+
+
+def test_default_candidates_follow_the_number_of_sensors(tmp_path):
+    """APG trains best alone below MANY_SENSORS and, from there on, mpc_residual_floor
+    with best as its challenger; a named --preset trains that one; run.json writes the
+    candidates out so that --resume trains the same ones."""
+    parser = build_parser()
+    few, many = paper_scenario(), paper_scenario(system="k10")
+    apg = agents.get_agent("apg")
+    assert apg.default_candidates_for(few) == ("best",)
+    assert apg.default_candidates_for(many) == ("mpc_residual_floor", "best")
+    for spec in agents.AGENTS.values():
+        for scenario in (few, many, None):
+            candidates = spec.default_candidates_for(scenario)
+            assert candidates[0] == spec.default_preset_for(scenario)
+            assert set(candidates) <= set(spec.presets) | {""}
+    args = parser.parse_args(["train"])
+    assert list(_candidate_configs(args, few)) == ["best"] and args.select is None
+    argv = ["train", "--total-steps", "4096", "--out", str(tmp_path / "k10")]
+    args = parser.parse_args(argv)
+    configs = _candidate_configs(args, many)
+    assert list(configs) == ["mpc_residual_floor", "best"] and args.preset is None
+    assert all(c.total_steps == 4096 for c in configs.values())  # a flag applies to each
+    assert configs["best"] == agents.make_config("apg", "best", total_steps=4096)
+    args.argv = argv
+    saved = json.loads((_fresh_run_dir(args) / "run.json").read_text())["argv"]
+    assert saved[-5:] == ["--algo", "apg", "--select", "mpc_residual_floor", "best"]
+    named = parser.parse_args(["train", "--preset", "best"])
+    assert list(_candidate_configs(named, many)) == ["best"] and named.preset == "best"
+
+
+def test_train_select_keeps_what_a_fresh_evaluation_of_the_candidates_keeps(tmp_path, capsys):
+    from sc3jax.agents import checkpoint
+
+    out = tmp_path / "run"
+    argv = ["train", "--select", "default", "tokens", "--total-steps", "256", "--num-envs",
+            "8", "--seeds", "2", "--episodes", "8", "--validation-episodes", "16",
+            "--baselines", "equal", "--eval-episodes", "0", "--quiet",
+            "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert "selection on validation episodes: kept" in capsys.readouterr().out
+    record = json.loads((out / "selection.json").read_text())
+    assert record["validation_seed"] == 1 and record["validation_episodes"] == 16
+    evaluation = json.loads((out / "evaluation.json").read_text())["config"]
+    assert evaluation["preset"] == record["chosen"] and evaluation["selection"]["chosen"]
+    # the candidates saved, re-evaluated on the validation key: the same choice
+    presets = ("default", "tokens")
+    loaded = {p: checkpoint.load(out / "candidates" / p / "checkpoint") for p in presets}
+    schemes = {p: agents.seed_schemes(state, config) for p, (state, config, _) in loaded.items()}
+    scenario = loaded["default"][2]
+    again = select_candidate(validate_candidates(scenario, schemes, jax.random.PRNGKey(1), 16))
+    assert again.chosen == record["chosen"]
+    recorded = record["candidates"]["tokens"]["vs_primary_mean"]
+    np.testing.assert_allclose(again.versus_primary["tokens"].diff_mean, recorded, rtol=1e-5)
+    # DIR/checkpoint holds the kept candidate
+    state, config, _ = checkpoint.load(out / "checkpoint")
+    kept_state, kept_config, _ = loaded[record["chosen"]]
+    assert config == kept_config
+    leaves = [jax.tree.leaves(checkpoint.with_raw_key(s)) for s in (state, kept_state)]
+    for leaf, kept in zip(*leaves, strict=True):
+        np.testing.assert_array_equal(np.asarray(leaf), np.asarray(kept))
+    # resumed when finished: nothing trains again, the same choice and results
+    assert main(["train", "--resume", str(out), "--quiet"]) == 0
+    assert json.loads((out / "selection.json").read_text())["chosen"] == record["chosen"]
+    resumed = json.loads((out / "evaluation.json").read_text())
+    assert resumed["config"]["preset"] == record["chosen"]
