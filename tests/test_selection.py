@@ -4,6 +4,7 @@ it (paired 95% CI below 0), a challenger with non-finite or more diverged episod
 never kept, and the CLI's choice is the one an independent re-evaluation of the saved
 candidates makes."""
 
+import dataclasses
 import json
 
 import jax
@@ -191,3 +192,36 @@ def test_train_select_keeps_what_a_fresh_evaluation_of_the_candidates_keeps(tmp_
     assert json.loads((out / "selection.json").read_text())["chosen"] == record["chosen"]
     resumed = json.loads((out / "evaluation.json").read_text())
     assert resumed["config"]["preset"] == record["chosen"]
+
+
+def test_the_committed_selection_runs_follow_the_rule():
+    """The K = 10 selection runs the README reports (docs/results/selection_k10_*.json):
+    their candidates are the default's (mpc_residual_floor first, then best, the progress
+    line aside), and every recorded choice is the rule applied to the recorded numbers."""
+    from pathlib import Path
+
+    from sc3jax.evaluation.evaluate import paired_verdict
+
+    results = Path(__file__).parents[1] / "docs" / "results"
+    runs = sorted(results.glob("selection_k10_*.json"))
+    assert runs
+    for path in runs:
+        payload = json.loads(path.read_text())
+        for variant, preset in zip(payload["variants"], ("mpc_residual_floor", "best"),
+                                   strict=True):  # fmt: skip
+            expected = dataclasses.asdict(agents.make_config("apg", preset))
+            recorded = {**variant["config"], "progress_every": expected["progress_every"]}
+            assert recorded == expected, (path.name, preset)
+        selection = payload["selection"]
+        for choice in (selection["pooled"], *selection["per_seed"]):
+            primary, candidates = choice["primary"], choice["candidates"]
+            winners = []
+            for name, entry in candidates.items():
+                if name == primary:
+                    continue
+                verdict = paired_verdict(entry["vs_primary_mean"], entry["vs_primary_ci95"])
+                assert verdict == entry["vs_primary"], path.name
+                if verdict == "beats" and entry["eligible"]:
+                    winners.append(name)
+            kept = min(winners, key=lambda n: candidates[n]["cost_mean"]) if winners else primary
+            assert choice["chosen"] == kept, path.name
