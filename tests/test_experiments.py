@@ -637,7 +637,7 @@ def test_cached_references_are_read_back_and_a_tampered_file_recomputed(tmp_path
      ("apg_ablation", ["--episodes", "1"], "--episodes"),
      ("apg_ablation", ["--validation-episodes", "1"], "--validation-episodes"),
      ("apg_ablation", ["--num-sensors", "0"], "--num-sensors"),
-     ("apg_ablation", ["--num-states", "6"], "--num-states"),  # the paper's plant is 4-state
+     ("apg_ablation", ["--system", "paper", "--num-states", "6"], "--num-states"),  # 4 states
      ("bench_batch_of_one", ["--b-max", "-5"], "--b-max"),
      ("planner_sizing", ["--versus", "nope"], "--versus"),
      ("planner_sizing", ["--specs", "mpc:H=99"], "--specs"),
