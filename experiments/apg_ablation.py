@@ -24,7 +24,8 @@ among as `sc3jax train --select` does (`evaluation.selection`: the base kept unl
 another beats it there), once on the seeds pooled and once per seed; the JSON's
 "selection" holds both, with every candidate's validation cost.
 `--num-sensors` / `--num-states` size the built-in system as `sc3jax evaluate`'s do
-(the paper's 4-state plant read by K sensors, sensor k reading state k mod 4).
+(K sensors on the system's plant; only the random system k10 takes another n, e.g.
+K = n = 7 between the paper's 4 and k10's 10).
 Default variants: the base, hidden 128, window 32 with twice the env steps (the same
 gradient steps, each seeing twice as far ahead), `anneal_lr`, and learning rate 2e-3.
 Writes apg_ablation.{csv,json} to DIR (runs/apg_ablation).
