@@ -245,6 +245,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     print(f"references {', '.join(refs)}: {'read back from' if read else 'written to'} {cache}")
     keys = jax.random.split(jax.random.key(args.train_seed), args.seeds)
     validation_seed = args.seed + 2  # the selection's episodes: no agent trains on them
+    validation_key = jax.random.key(validation_seed)
     rows, base, summary, validation = [], None, [], {}
     for fields, config in args.variants:
         label = _label(fields)
@@ -255,9 +256,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         results = [evaluate(scenario, scheme, eval_key, args.episodes, split_episodes=True)
                    for scheme in schemes]  # fmt: skip
         if args.validation_episodes:
-            validation_key = jax.random.key(validation_seed)
             validation.update(validate_candidates(scenario, {label: schemes}, validation_key,
-                                                  args.validation_episodes, True))  # fmt: skip
+                                                  args.validation_episodes,
+                                                  split_episodes=True))  # fmt: skip
         if base is None:
             base = results
         rows += _seed_rows(label, results, base, refs, args.train_seed)

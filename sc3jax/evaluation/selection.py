@@ -20,8 +20,13 @@ from typing import Any
 
 import jax
 
-from sc3jax.evaluation.evaluate import EvalResult, PairedDifference, paired_difference, pooled
-from sc3jax.evaluation.evaluate import evaluate as evaluate_scheme
+from sc3jax.evaluation.evaluate import (
+    EvalResult,
+    PairedDifference,
+    evaluate,
+    paired_difference,
+    pooled,
+)
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes.registry import BoundScheme
 
@@ -123,6 +128,6 @@ def validate_candidates(
     Returns:
       name -> one `EvalResult` per agent, the input for `select_candidate`.
     """
-    return {name: [evaluate_scheme(scenario, agent, key, episodes, split_episodes=split_episodes)
+    return {name: [evaluate(scenario, agent, key, episodes, split_episodes=split_episodes)
                    for agent in agents]
             for name, agents in candidates.items()}  # fmt: skip
