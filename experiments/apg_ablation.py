@@ -188,19 +188,24 @@ def _seed_rows(
 ) -> list[dict]:
     """One row per seed (`seed` i: training key split(key(train_seed), n)[i]): its cost
     and its paired differences to the base's agent of the same seed and to every
-    reference (mean, 95% CI, verdict)."""
+    reference (mean, 95% CI, verdict), in the sampled cost and, as `vs_<ref>_cond_*`, in
+    the conditional cost (model §7; empty for a reference read back from a cache written
+    before conditional costs were kept)."""
     from sc3jax.evaluation.evaluate import paired_difference
 
     rows = []
     for seed, (result, base_result) in enumerate(zip(results, base, strict=True)):
         row = {"variant": label, "train_seed": train_seed, "seed": seed,
-               "cost_mean": result.cost_mean,
-               "cost_ci95": result.cost_ci95, "diverged": result.diverged}  # fmt: skip
+               "cost_mean": result.cost_mean, "cost_ci95": result.cost_ci95,
+               "conditional_cost": result.conditional_cost,
+               "diverged": result.diverged}  # fmt: skip
         for ref_name, ref in (("base", base_result), *refs.items()):
-            diff = paired_difference(result, ref)
-            row[f"vs_{ref_name}_mean"] = diff.diff_mean
-            row[f"vs_{ref_name}_ci95"] = diff.diff_ci95
-            row[f"vs_{ref_name}"] = diff.verdict
+            for metric, suffix in (("cost", ""), ("conditional_cost", "_cond")):
+                diff = paired_difference(result, ref, metric)
+                recorded = diff.episodes >= 2
+                row[f"vs_{ref_name}{suffix}_mean"] = diff.diff_mean if recorded else None
+                row[f"vs_{ref_name}{suffix}_ci95"] = diff.diff_ci95 if recorded else None
+                row[f"vs_{ref_name}{suffix}"] = diff.verdict if recorded else None
         rows.append(row)
     return rows
 
@@ -262,14 +267,18 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         if base is None:
             base = results
         rows += _seed_rows(label, results, base, refs, args.train_seed)
-        averaged = paired_difference(pooled(label, results), pooled("base", base))
+        averaged, conditional = (paired_difference(pooled(label, results), pooled("base", base),
+                                                   metric)
+                                 for metric in ("cost", "conditional_cost"))  # fmt: skip
         summary.append({"variant": label, "fields": fields, "config": dataclasses.asdict(config),
                         "train_seconds": timer.seconds, **averaged.to_dict(),
-                        "verdict": averaged.verdict})  # fmt: skip
+                        "verdict": averaged.verdict, "conditional": {
+                            **conditional.to_dict(), "verdict": conditional.verdict}})  # fmt: skip
         print(f"{label}: trained {args.seeds} seeds in {timer.seconds:.0f} s; costs "
               f"{[round(r.cost_mean, 5) for r in results]}; seed-averaged − base "
-              f"{averaged.diff_mean:+.5f} ± {averaged.diff_ci95:.5f} ({averaged.verdict})",
-              flush=True)  # fmt: skip
+              f"{averaged.diff_mean:+.5f} ± {averaged.diff_ci95:.5f} ({averaged.verdict}), "
+              f"conditional cost {conditional.diff_mean:+.5f} ± {conditional.diff_ci95:.5f} "
+              f"({conditional.verdict})", flush=True)  # fmt: skip
     paths = setup.output_paths(out, NAME)
     setup.write_rows_csv(paths["csv"], rows)
     references = {name: result.to_dict() for name, result in refs.items()}

@@ -24,7 +24,7 @@ import jax
 import sc3jax
 from sc3jax import agents, devices
 from sc3jax.configure import configure_compile_cache, configure_cpu, initialize_distributed
-from sc3jax.evaluation import sweep
+from sc3jax.evaluation import PAIRED_METRICS, sweep
 from sc3jax.files import atomic_target, json_text, versions, write_atomic
 from sc3jax.loop.scenario import SYSTEMS
 from sc3jax.schemes import scheme_names
@@ -121,16 +121,18 @@ def _reference(results: list, name: str | None):
     return next((r for r in results if r.scheme == name), None) if name else None
 
 
-def _write_json(path: str, config: dict, scenario, results: list, reference=None) -> None:
+def _write_json(path: str, config: dict, scenario, results: list, reference=None,
+                metric: str = "cost") -> None:  # fmt: skip
     """Results with the config and scenario that made them; with a `reference`, every
-    other scheme's entry carries paired_vs, diff_mean, diff_ci95 (model §7)."""
+    other scheme's entry carries paired_vs, diff_mean, diff_ci95 and paired_metric
+    (`metric`, model §7)."""
     from sc3jax.evaluation.evaluate import paired_difference
 
     entries = {}
     for r in results:
         entries[r.scheme] = r.to_dict()
         if reference is not None and r is not reference:
-            entries[r.scheme].update(paired_difference(r, reference).to_dict())
+            entries[r.scheme].update(paired_difference(r, reference, metric).to_dict())
     payload = {"config": config, "scenario": scenario.to_dict(), "results": entries,
                "versions": versions()}  # fmt: skip
     write_atomic(path, json_text(payload))
@@ -183,7 +185,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         f"{scenario.horizon} cycles, seed {args.seed}: mean LQR cost per cycle"
     )
     reference = _reference(results, args.paired_vs)
-    print(format_table(results, title, reference))
+    print(format_table(results, title, reference, args.paired_metric))
     print(f"evaluated {len(results)} schemes in {elapsed:.1f} s")
     if args.out:
         config = {
@@ -196,8 +198,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             "system": args.system,
             "scenario_seed": args.scenario_seed,
             "paired_vs": reference.scheme if reference else None,
+            "paired_metric": args.paired_metric,
         }
-        _write_json(args.out, config, scenario, results, reference)
+        _write_json(args.out, config, scenario, results, reference, args.paired_metric)
         print(f"wrote {args.out}")
     return 0
 
@@ -485,7 +488,7 @@ def cmd_train(args: argparse.Namespace) -> int:
              f"{args.episodes} evaluation episodes x {scenario.horizon} cycles "
              f"(eval seed {args.eval_seed})")  # fmt: skip
     reference = _reference(results, args.paired_vs)
-    print(format_table(results, title, reference))
+    print(format_table(results, title, reference, args.paired_metric))
     run_config = {"command": "train", "agent": args.algo,
                   "agent_config": dataclasses.asdict(config), "preset": preset,
                   "selection": selection.to_dict() if selection else None,
@@ -497,8 +500,10 @@ def cmd_train(args: argparse.Namespace) -> int:
                       config)), "eval_episodes": plan.eval_episodes,
                   "best_records": run.best_records, "resumed_from": run.resumed_from,
                   "system": args.system, "scenario_seed": args.scenario_seed,
-                  "paired_vs": reference.scheme if reference else None}  # fmt: skip
-    _write_json(str(out / "evaluation.json"), run_config, scenario, results, reference)
+                  "paired_vs": reference.scheme if reference else None,
+                  "paired_metric": args.paired_metric}  # fmt: skip
+    _write_json(str(out / "evaluation.json"), run_config, scenario, results, reference,
+                args.paired_metric)  # fmt: skip
     best = "best/, " if run.best_records is not None else ""
     trained_in = f"{best}checkpoints/, tensorboard/, "
     if selection:
@@ -822,6 +827,14 @@ def _add_paired_arg(p: argparse.ArgumentParser) -> None:
         help="reference scheme of the paired differences (same draws, 95%% CI), one of the "
         f"evaluated ones; '' for none (default: {DEFAULT_PAIRED_VS} when it is evaluated)",
     )
+    p.add_argument(
+        "--paired-metric",
+        default="cost",
+        choices=PAIRED_METRICS,
+        help="what the paired differences compare per episode: the sampled cost, or the "
+        "conditional cost (the same expectation without the state noise, far less "
+        "variance; model §7) (default: %(default)s)",
+    )
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -865,7 +878,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--eval-seed", type=int, default=0, help="default: %(default)s")
     tr.add_argument("--select", nargs="+", metavar="PRESET",
                     help="train each preset of --algo and keep the first unless another "
-                         "beats it on validation episodes (paired 95%% CI below 0); "
+                         "beats it on validation episodes (paired 95%% CI of the "
+                         "conditional cost below 0); "
                          "default with neither this nor --preset: the agent's candidates "
                          f"for the scenario (apg from {agents.apg.MANY_SENSORS} sensors on: "
                          "mpc_residual_floor, best)")  # fmt: skip

@@ -388,6 +388,12 @@ CASES: list[tuple[str, str, Argv, str]] = [
     ("value", "paired-vs-unknown", _evaluate("--paired-vs", "bogus"), "--paired-vs: 'bogus'"),
     (
         "value",
+        "paired-metric-unknown",
+        _evaluate("--paired-metric", "mean"),
+        "argument --paired-metric: invalid choice: 'mean'",
+    ),
+    (
+        "value",
         "paired-vs-not-evaluated",
         _evaluate("--schemes", "equal", "--paired-vs", "greedy"),
         "--paired-vs: 'greedy' is not among",

@@ -38,6 +38,20 @@ def test_cli_writes_results_with_config_and_scenario(tmp_path, capsys):
     assert set(data["results"]) == {"equal", "sensing"}
     for res in data["results"].values():
         assert set(RESULT_KEYS) <= set(res)
+    assert data["config"]["paired_metric"] == "cost"
+    # --paired-metric conditional_cost pairs the conditional costs (model §7)
+    cond = tmp_path / "c.json"
+    assert main(["evaluate", "--b-max", "40000", "--schemes", "equal", "sensing",
+                 "--episodes", "64", "--seed", "1", "--paired-vs", "equal",
+                 "--paired-metric", "conditional_cost", "--out", str(cond)]) == 0  # fmt: skip
+    assert "conditional cost, paired 95% CI" in capsys.readouterr().out
+    entry = json.loads(cond.read_text())["results"]["sensing"]
+    equal = json.loads(cond.read_text())["results"]["equal"]
+    assert entry["paired_metric"] == "conditional_cost"
+    assert entry["paired_vs"] == "equal" and entry["diff_mean"] < 0
+    assert entry["conditional_cost"] - equal["conditional_cost"] == pytest.approx(
+        entry["diff_mean"], rel=1e-4
+    )
     # The written scenario reproduces the same numbers.
     scn_file = tmp_path / "s.json"
     scn_file.write_text(json.dumps(data["scenario"]))

@@ -49,3 +49,38 @@ def test_misaligned_episodes_are_refused(results):
     short = evaluate(scenario, "equal", jax.random.PRNGKey(11), episodes=150)
     with pytest.raises(ValueError, match="not a multiple"):
         paired_difference(short, results["equal"])
+
+
+def test_conditional_cost_pairs_tighter_on_the_same_difference(results):
+    """The conditional cost's paired difference (model §7) estimates the sampled one's
+    expectation: the two CIs overlap, and the conditional one is several times narrower."""
+    eq, se = results["equal"], results["sensing"]
+    sampled = paired_difference(se, eq)
+    conditional = paired_difference(se, eq, "conditional_cost")
+    assert conditional.metric == "conditional_cost" and sampled.metric == "cost"
+    gap = abs(conditional.diff_mean - sampled.diff_mean)
+    assert gap < sampled.diff_ci95 + conditional.diff_ci95
+    assert conditional.diff_ci95 < 0.5 * sampled.diff_ci95
+    diff = se.episode_conditional_cost.astype(np.float64) - eq.episode_conditional_cost
+    np.testing.assert_allclose(conditional.diff_mean, diff.mean(), rtol=1e-6)
+    with pytest.raises(ValueError, match="metric: must be one of"):
+        paired_difference(se, eq, "state_cost")
+
+
+def test_records_keep_the_conditional_costs(results):
+    """to_record / from_record round-trip both per-episode arrays; a record written
+    before conditional costs were kept reads back with NaN for them (never paired)."""
+    from sc3jax.evaluation import EvalResult
+
+    record = results["sensing"].to_record()
+    again = EvalResult.from_record(record)
+    np.testing.assert_array_equal(again.episode_conditional_cost,
+                                  results["sensing"].episode_conditional_cost)  # fmt: skip
+    assert again.conditional_cost == results["sensing"].conditional_cost
+    old = {k: v for k, v in record.items() if "conditional" not in k}
+    legacy = EvalResult.from_record(old)
+    assert np.all(np.isnan(legacy.episode_conditional_cost)) and np.isnan(legacy.conditional_cost)
+    assert paired_difference(legacy, results["equal"], "conditional_cost").episodes == 0
+    np.testing.assert_array_equal(legacy.episode_cost, results["sensing"].episode_cost)
+    with pytest.raises(ValueError, match="conditional costs for 200 episodes"):
+        EvalResult.from_record({**record, "episode_conditional_cost": [1.0]})

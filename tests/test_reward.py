@@ -82,3 +82,52 @@ def test_unknown_kind():
     with pytest.raises(ValueError, match="sampled.*expected"):
         reward.make_training_reward("dense", 1.0, paper_scenario())
     assert reward.REWARDS == ("sampled", "expected")
+
+
+# --------------------------------------------------------------------------- conditional cost
+
+
+@pytest.fixture(scope="module")
+def short_episodes():
+    """Per-episode sampled costs, conditional costs (`reward.conditional_cost`, as the
+    evaluation computes them) and the same without the end term, of greedy over 10-cycle
+    episodes at 40 kHz: short enough that the end term matters."""
+    from sc3jax.evaluation import episode_metrics
+    from sc3jax.schemes.greedy import greedy
+
+    s = paper_scenario(B_max=40e3, horizon=10)
+    metrics = jax.jit(lambda k: episode_metrics(s, greedy, k, 8192))(jax.random.key(3))
+    without_end = reward.cost_floor(s) + metrics["expected_cost"]
+    return tuple(np.asarray(a, np.float64)
+                 for a in (metrics["cost"], metrics["conditional_cost"], without_end))  # fmt: skip
+
+
+def test_conditional_cost_has_the_sampled_costs_expectation(short_episodes):
+    """model §7: E[conditional cost] = E[mean_t c_t] on 8192 episodes, where leaving out the
+    end term (tr(S P1) − E[x_{N+1}ᵀ S x_{N+1} | info]) / N would show as a bias; and its
+    per-episode spread is a fraction of the sampled cost's."""
+    sampled, conditional, without_end = short_episodes
+    assert np.all(np.isfinite(conditional))
+    diff = sampled - conditional
+    se = diff.std(ddof=1) / np.sqrt(diff.size)
+    assert abs(diff.mean()) < 4 * se, (diff.mean(), se)
+    biased = sampled - without_end
+    assert abs(biased.mean()) > 8 * biased.std(ddof=1) / np.sqrt(biased.size)
+    assert conditional.std() < 0.5 * sampled.std()
+
+
+def test_conditional_cost_of_a_constant_posterior():
+    """With every tr(M P_t) = m and the end state's prior equal to the start's (x̂ = 0,
+    P = P1), the conditional cost is tr(S V) + m exactly; an end prior of x̂ with P = P1
+    lowers it by x̂ᵀ S x̂ / N (float64 reference)."""
+    s = paper_scenario()
+    state, _ = env.reset(jax.random.key(0), s)
+    costs = jnp.full(8, 0.25)
+    floor = np.trace(np.asarray(s.S, np.float64) @ np.asarray(s.V, np.float64))
+    np.testing.assert_allclose(reward.conditional_cost(state, costs, s), floor + 0.25, rtol=1e-5)
+    xhat = jnp.arange(1.0, 5.0)
+    moved = state.replace(xhat=xhat)
+    x = np.asarray(xhat, np.float64)
+    end = x @ np.asarray(s.S, np.float64) @ x / 8
+    np.testing.assert_allclose(reward.conditional_cost(moved, costs, s), floor + 0.25 - end,
+                               rtol=1e-5)  # fmt: skip

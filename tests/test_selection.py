@@ -19,15 +19,19 @@ from sc3jax.evaluation.selection import select_candidate, validate_candidates
 from sc3jax.loop.scenario import paper_scenario
 
 
-def _result(name: str, costs, diverged: float = 0.0) -> EvalResult:
-    """An evaluation with these per-episode costs (the fields selection reads)."""
+def _result(name: str, costs, diverged: float = 0.0, conditional=None) -> EvalResult:
+    """An evaluation with these per-episode costs (the fields selection reads); its
+    conditional costs are `conditional`, by default the same numbers."""
     costs = np.asarray(costs, np.float32)
+    conditional = costs if conditional is None else np.asarray(conditional, np.float32)
     finite = costs[np.isfinite(costs)]
     return EvalResult(scheme=name, cost_mean=float(finite.mean()),
                       cost_ci95=float(1.96 * finite.std(ddof=1) / np.sqrt(finite.size)),
                       state_cost=0.0, input_cost=0.0, throughput=0.0, bandwidth_share=[1.0],
                       diverged=diverged, nonfinite=float(1 - finite.size / costs.size),
-                      expected_cost=0.0, episodes=costs.size, episode_cost=costs)  # fmt: skip
+                      expected_cost=0.0, conditional_cost=float(np.nanmean(conditional)),
+                      episodes=costs.size, episode_cost=costs,
+                      episode_conditional_cost=conditional)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +63,28 @@ def test_a_lower_mean_within_the_noise_keeps_the_primary(episodes):
     assert selection.validation["lower"].cost_mean < selection.validation["primary"].cost_mean
     assert selection.versus_primary["lower"].verdict == "ties"
     assert selection.chosen == "primary"
+
+
+def test_the_rule_pairs_the_conditional_cost(episodes):
+    """A challenger whose conditional costs lead clearly while its sampled costs carry the
+    state noise (a tie there): kept on the default metric, not on the sampled cost; the
+    record names the metric and gives both differences."""
+    rng = np.random.default_rng(9)
+    conditional = 0.3 * episodes  # the part the allocation drives, little spread
+    lead = conditional - 0.01 + 0.002 * rng.standard_normal(episodes.size)
+    noise = rng.standard_normal((2, episodes.size))  # each agent's own state noise
+    primary = _result("p", conditional + noise[0], conditional=conditional)
+    challenger = _result("c", lead + noise[1], conditional=lead)
+    validation = {"primary": [primary], "challenger": [challenger]}
+    selection = select_candidate(validation)
+    assert selection.metric == "conditional_cost" and selection.chosen == "challenger"
+    assert select_candidate(validation, metric="cost").chosen == "primary"
+    entry = selection.to_dict()["candidates"]["challenger"]
+    assert entry["vs_primary"] == "beats" and entry["vs_primary_cost"] == "ties"
+    assert selection.to_dict()["metric"] == "conditional_cost"
+    assert "conditional cost against primary" in selection.summary_line()
+    with pytest.raises(ValueError, match="metric must be one of"):
+        select_candidate(validation, metric="mean")
 
 
 def test_of_several_winners_the_lowest_is_kept(episodes):
@@ -117,10 +143,13 @@ def test_validation_of_registered_schemes_matches_direct_paired_evaluations():
     validation = validate_candidates(scenario, schemes, key, 200)
     selection = select_candidate(validation)
     assert selection.chosen == "sensing"
-    direct = paired_difference(evaluate(scenario, "sensing", key, 200),
-                               evaluate(scenario, "equal", key, 200))  # fmt: skip
+    sensing, equal = (evaluate(scenario, name, key, 200) for name in ("sensing", "equal"))
+    direct = paired_difference(sensing, equal, "conditional_cost")
     np.testing.assert_allclose(selection.versus_primary["sensing"].diff_mean, direct.diff_mean,
                                rtol=1e-6)  # fmt: skip
+    entry = selection.to_dict()["candidates"]["sensing"]
+    np.testing.assert_allclose(entry["vs_primary_cost_mean"],
+                               paired_difference(sensing, equal).diff_mean, rtol=1e-6)  # fmt: skip
     flipped = select_candidate({"sensing": validation["sensing"], "equal": validation["equal"]})
     assert flipped.chosen == "sensing" and flipped.versus_primary["equal"].verdict == "trails"
 
@@ -223,5 +252,6 @@ def test_the_committed_selection_runs_follow_the_rule():
                 assert verdict == entry["vs_primary"], path.name
                 if verdict == "beats" and entry["eligible"]:
                     winners.append(name)
-            kept = min(winners, key=lambda n: candidates[n]["cost_mean"]) if winners else primary
+            mean = "conditional_cost" if choice.get("metric") == "conditional_cost" else "cost_mean"
+            kept = min(winners, key=lambda n: candidates[n][mean]) if winners else primary
             assert choice["chosen"] == kept, path.name

@@ -6,6 +6,7 @@ its `drl` rows and is imported on its own (`from sc3jax.evaluation import sweep`
 """
 
 from sc3jax.evaluation.evaluate import (
+    PAIRED_METRICS,
     RESULT_KEYS,
     EvalResult,
     episode_metrics,
@@ -21,6 +22,7 @@ from sc3jax.evaluation.evaluate import (
 )
 
 __all__ = [
+    "PAIRED_METRICS",
     "RESULT_KEYS",
     "EvalResult",
     "episode_metrics",

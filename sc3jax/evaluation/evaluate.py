@@ -34,6 +34,7 @@ from jax.sharding import Mesh
 
 from sc3jax import devices
 from sc3jax.loop.env import EnvState
+from sc3jax.loop.reward import conditional_cost
 from sc3jax.loop.scenario import Scenario
 from sc3jax.schemes.episode import run_episode
 from sc3jax.schemes.registry import BoundScheme, Scheme, bind, episode_scheme, is_non_causal
@@ -63,13 +64,16 @@ def episode_means(state: EnvState, info: dict[str, Array], scenario: Scenario) -
 
     Returns per-cycle means over the episode of cost, state_cost, input_cost,
     throughput (total bits per cycle, Σ_k D_k), bandwidth_share (K,) = B_k/B_max,
-    expected_cost (tr(M P_t)), plus `diverged` and `finite` flags.
+    expected_cost (tr(M P_t)), conditional_cost (the cost with its state noise averaged
+    out, `loop.reward.conditional_cost`), plus `diverged` and `finite` flags (finite:
+    both costs finite in every cycle).
     """
     per_cycle = {name: info[name] for name in ("cost", "state_cost", "input_cost", "expected_cost")}
     per_cycle["throughput"] = jnp.sum(info["throughput"], axis=-1)
     per_cycle["bandwidth_share"] = info["bandwidth"] / scenario.B_max
     means = jax.tree.map(lambda a: jnp.mean(a, axis=0), per_cycle)
-    finite = jnp.all(jnp.isfinite(per_cycle["cost"]))
+    means["conditional_cost"] = conditional_cost(state, info["expected_cost"], scenario)
+    finite = jnp.all(jnp.isfinite(per_cycle["cost"])) & jnp.isfinite(means["conditional_cost"])
     return {**means, "diverged": state.diverged | ~finite, "finite": finite}
 
 
@@ -116,7 +120,8 @@ def summarize(metrics: dict[str, Array]) -> dict[str, Array]:
 
     cost = metrics["cost"]
     var = jnp.sum(jnp.where(finite, (cost - mean(cost)) ** 2, 0.0)) / jnp.maximum(n - 1, 1)
-    names = ("cost", "state_cost", "input_cost", "throughput", "bandwidth_share", "expected_cost")
+    names = ("cost", "state_cost", "input_cost", "throughput", "bandwidth_share", "expected_cost",
+             "conditional_cost")  # fmt: skip
     out = {name: mean(metrics[name]) for name in names}
     out["cost_ci95"] = 1.96 * jnp.sqrt(var / n)
     out["diverged"] = jnp.mean(metrics["diverged"].astype(cost.dtype))
@@ -126,7 +131,9 @@ def summarize(metrics: dict[str, Array]) -> dict[str, Array]:
 
 @dataclasses.dataclass(frozen=True)
 class EvalResult:
-    """One scheme's evaluation (host floats); `episode_cost` keeps the per-episode means."""
+    """One scheme's evaluation (host floats); `episode_cost` keeps the per-episode means,
+    `episode_conditional_cost` the per-episode conditional costs (model §7; NaN in a record
+    written before they were kept)."""
 
     scheme: str
     cost_mean: float
@@ -138,37 +145,56 @@ class EvalResult:
     diverged: float  # fraction of episodes
     nonfinite: float  # fraction of episodes with a non-finite cost (excluded from means)
     expected_cost: float  # mean tr(M P_t)
+    conditional_cost: float  # mean of the conditional cost (`loop.reward.conditional_cost`)
     episodes: int
     episode_cost: np.ndarray = dataclasses.field(repr=False, compare=False)
+    episode_conditional_cost: np.ndarray = dataclasses.field(repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in RESULT_KEYS}
-        d.update(nonfinite=self.nonfinite, expected_cost=self.expected_cost, episodes=self.episodes)
+        d.update(nonfinite=self.nonfinite, expected_cost=self.expected_cost,
+                 conditional_cost=self.conditional_cost, episodes=self.episodes)  # fmt: skip
         return d
 
     def to_record(self) -> dict[str, Any]:
         """`to_dict` with the scheme and the per-episode costs (a JSON record that
         `from_record` reads back, e.g. to pair a later evaluation against it)."""
         return {**self.to_dict(), "scheme": self.scheme, "episode_cost": self.episode_cost.tolist(),
+                "episode_conditional_cost": self.episode_conditional_cost.tolist(),
                 "episode_cost_dtype": str(self.episode_cost.dtype)}  # fmt: skip
 
     @classmethod
     def from_record(cls, record: dict[str, Any]) -> EvalResult:
-        """The result that `to_record` wrote (a KeyError names a missing field)."""
-        fields = {f.name: record[f.name] for f in dataclasses.fields(cls)}
+        """The result that `to_record` wrote (a KeyError names a missing field). A record
+        written before the conditional costs were kept reads back with NaN for them."""
+        optional = {"conditional_cost": float("nan"), "episode_conditional_cost": None}
+        fields = {f.name: record.get(f.name, optional.get(f.name)) if f.name in optional
+                  else record[f.name] for f in dataclasses.fields(cls)}  # fmt: skip
         dtype = np.dtype(record["episode_cost_dtype"])
-        return cls(**{**fields, "episode_cost": np.asarray(fields["episode_cost"], dtype)})
+        costs = np.asarray(fields["episode_cost"], dtype)
+        conditional = fields["episode_conditional_cost"]
+        conditional = (np.full_like(costs, np.nan) if conditional is None
+                       else np.asarray(conditional, dtype))  # fmt: skip
+        if conditional.shape != costs.shape:
+            raise ValueError(f"record of {record['scheme']!r}: {conditional.size} conditional "
+                             f"costs for {costs.size} episodes")  # fmt: skip
+        return cls(**{**fields, "episode_cost": costs, "episode_conditional_cost": conditional})
 
 
 def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
                        spread: bool = False):  # fmt: skip
     metrics = episode_metrics(scenario, bound, key, episodes, spread=spread)
-    return summarize(metrics), metrics["cost"]
+    summary = {**summarize(metrics), "episode_conditional_cost": masked_episode_cost(
+        metrics, "conditional_cost")}  # fmt: skip
+    return summary, metrics["cost"]
 
 
 def summarize_with_costs(metrics: dict[str, Array]) -> dict[str, Array]:
-    """`summarize` and the per-episode costs for pairing (`masked_episode_cost`)."""
-    return {**summarize(metrics), "episode_cost": masked_episode_cost(metrics)}
+    """`summarize` and the per-episode costs and conditional costs for pairing
+    (`masked_episode_cost`)."""
+    conditional = masked_episode_cost(metrics, "conditional_cost")
+    return {**summarize(metrics), "episode_cost": masked_episode_cost(metrics),
+            "episode_conditional_cost": conditional}  # fmt: skip
 
 
 def _summary(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
@@ -178,9 +204,10 @@ def _summary(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
     return summarize_with_costs(metrics), {n: summarize_with_costs(m) for n, m in starts.items()}
 
 
-def masked_episode_cost(metrics: dict[str, Array]) -> Array:
-    """Per-episode mean cost, NaN for an episode with a non-finite cost (for pairing)."""
-    return jnp.where(metrics["finite"], metrics["cost"], jnp.nan)
+def masked_episode_cost(metrics: dict[str, Array], name: str = "cost") -> Array:
+    """Per-episode mean cost (or another per-episode metric `name`), NaN for an episode
+    that is not finite (for pairing)."""
+    return jnp.where(metrics["finite"], metrics[name], jnp.nan)
 
 
 def _unlabelled(bound: BoundScheme) -> BoundScheme:
@@ -265,8 +292,10 @@ def _result(name: str, summary: dict, episode_cost: Array, episodes: int) -> Eva
         diverged=float(summary["diverged"]),
         nonfinite=float(summary["nonfinite"]),
         expected_cost=float(summary["expected_cost"]),
+        conditional_cost=float(summary["conditional_cost"]),
         episodes=episodes,
         episode_cost=np.asarray(episode_cost),
+        episode_conditional_cost=np.asarray(summary["episode_conditional_cost"]),
     )
 
 
@@ -391,6 +420,7 @@ def evaluate_stacked(
 def pooled(name: str, results: list[EvalResult]) -> EvalResult:
     """Pool the episodes of several evaluations (e.g. seeds of one agent) into one result."""
     costs = np.concatenate([r.episode_cost for r in results])
+    conditional = np.concatenate([r.episode_conditional_cost for r in results])
     finite = np.isfinite(costs)
     episodes = [r.episodes for r in results]
     weights = np.array([r.episodes * (1 - r.nonfinite) for r in results])
@@ -411,8 +441,10 @@ def pooled(name: str, results: list[EvalResult]) -> EvalResult:
         diverged=float(np.average([r.diverged for r in results], weights=episodes)),
         nonfinite=float(1 - finite.mean()),
         expected_cost=avg("expected_cost"),
+        conditional_cost=float(np.nanmean(conditional)) if finite.any() else float("nan"),
         episodes=len(costs),
         episode_cost=costs,
+        episode_conditional_cost=conditional,
     )
 
 
@@ -436,6 +468,7 @@ class PairedDifference:
     diff_mean: float
     diff_ci95: float
     episodes: int  # episodes finite for both
+    metric: str = "cost"  # one of PAIRED_METRICS
 
     @property
     def verdict(self) -> str:
@@ -444,14 +477,29 @@ class PairedDifference:
 
     def to_dict(self) -> dict[str, Any]:
         return {"paired_vs": self.paired_vs, "diff_mean": self.diff_mean,
-                "diff_ci95": self.diff_ci95, "paired_episodes": self.episodes}  # fmt: skip
+                "diff_ci95": self.diff_ci95, "paired_episodes": self.episodes,
+                "paired_metric": self.metric}  # fmt: skip
 
 
-def _per_episode(result: EvalResult, episodes: int) -> np.ndarray:
+#: What a paired difference compares, per episode: "cost", the sampled per-cycle cost that
+#: every table reports, or "conditional_cost", its state noise averaged out given the
+#: hub's information (`loop.reward.conditional_cost`): the same expectation, far less
+#: variance; validation judges on it (`evaluation.selection`).
+PAIRED_METRICS = ("cost", "conditional_cost")
+
+
+def _episode_values(result: EvalResult, metric: str) -> np.ndarray:
+    if metric not in PAIRED_METRICS:
+        raise ValueError(f"metric: must be one of {PAIRED_METRICS}, got {metric!r}")
+    return np.asarray(result.episode_cost if metric == "cost"
+                      else result.episode_conditional_cost, np.float64)  # fmt: skip
+
+
+def _per_episode(result: EvalResult, episodes: int, metric: str = "cost") -> np.ndarray:
     """The result's per-episode costs aligned with `episodes` reference episodes: a pooled
     result of k evaluations on the same key (k·E costs) is averaged over its k parts per
     episode (the seed-averaged agent on exactly the reference's draws)."""
-    costs = np.asarray(result.episode_cost, np.float64)
+    costs = _episode_values(result, metric)
     if costs.size == episodes:
         return costs
     if costs.size % episodes:
@@ -460,20 +508,24 @@ def _per_episode(result: EvalResult, episodes: int) -> np.ndarray:
     return costs.reshape(-1, episodes).mean(axis=0)
 
 
-def paired_difference(result: EvalResult, reference: EvalResult) -> PairedDifference:
+def paired_difference(
+    result: EvalResult, reference: EvalResult, metric: str = "cost"
+) -> PairedDifference:
     """Paired difference of `result` to `reference`, both evaluated with the same key.
 
     Args:
       result: the scheme's evaluation (a `pooled` result of seeds is averaged per episode).
       reference: the reference scheme's evaluation on the same key and episode count.
+      metric: "cost" (the sampled cost) or "conditional_cost" (`PAIRED_METRICS`).
 
     Returns:
-      A `PairedDifference`: mean and 95% normal CI (1.96 s/√n) of cost − reference cost
-      over the episodes that are finite for both; NaN if fewer than two are.
+      A `PairedDifference`: mean and 95% normal CI (1.96 s/√n) of the metric's per-episode
+      difference result − reference over the episodes that are finite for both; NaN if
+      fewer than two are.
     """
-    ref = np.asarray(reference.episode_cost, np.float64)
-    mean, ci, n = paired_stats(_per_episode(result, ref.size), ref)
-    return PairedDifference(result.scheme, reference.scheme, mean, ci, n)
+    ref = _episode_values(reference, metric)
+    mean, ci, n = paired_stats(_per_episode(result, ref.size, metric), ref)
+    return PairedDifference(result.scheme, reference.scheme, mean, ci, n, metric)
 
 
 def paired_verdict(diff_mean: float, diff_ci95: float) -> str:
@@ -497,17 +549,23 @@ def paired_stats(costs: Any, reference_costs: Any) -> tuple[float, float, int]:
 
 
 def format_table(
-    results: list[EvalResult], title: str = "", reference: EvalResult | None = None
+    results: list[EvalResult],
+    title: str = "",
+    reference: EvalResult | None = None,
+    metric: str = "cost",
 ) -> str:
     """A fixed-width table: scheme, cost ± CI, state, input, throughput, diverged; with a
-    `reference` (evaluated on the same key) also the paired difference to it ± its CI and
-    the verdict (beats / ties / trails)."""
+    `reference` (evaluated on the same key) also the paired difference of `metric`
+    (`PAIRED_METRICS`) to it ± its CI and the verdict (beats / ties / trails)."""
     header = (
         f"{'scheme':<14}{'cost (95% CI)':>22}{'state':>11}{'input':>11}"
         f"{'bits/cycle':>12}{'diverged':>10}"
     )
     if reference is not None:
-        header += f"{'vs ' + reference.scheme + ' (paired 95% CI)':>34}"
+        paired = "paired 95% CI" if metric == "cost" else "conditional cost, paired 95% CI"
+        label = f"vs {reference.scheme} ({paired})"
+        width = max(34, len(label) + 2)
+        header += f"{label:>{width}}"
     lines = [title] if title else []
     lines += [header, "-" * len(header)]
     for r in results:
@@ -517,7 +575,7 @@ def format_table(
             f"{r.throughput:>12.1f}{r.diverged:>9.1%}"
         )
         if reference is not None and r is not reference:
-            d = paired_difference(r, reference)
-            line += f"{f'{d.diff_mean:+.3g} ± {d.diff_ci95:.2g} {d.verdict}':>34}"
+            d = paired_difference(r, reference, metric)
+            line += f"{f'{d.diff_mean:+.3g} ± {d.diff_ci95:.2g} {d.verdict}':>{width}}"
         lines.append(line)
     return "\n".join(lines)

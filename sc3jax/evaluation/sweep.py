@@ -32,7 +32,6 @@ from sc3jax.evaluation.evaluate import (
     check_episodes,
     episode_metrics,
     evaluate_stacked,
-    masked_episode_cost,
     paired_stats,
     paired_verdict,
     summarize,
@@ -420,7 +419,7 @@ def _point_results(keys, scenario, eval_key, hyperparameters, learners, episodes
         metrics = devices.map_leading(metrics_of)(states)
         per_seed[name] = jax.vmap(summarize)(metrics)
         by_episode = _pool_seeds(metrics)
-        pooled[name] = {**summarize(by_episode), "episode_cost": masked_episode_cost(by_episode)}
+        pooled[name] = summarize_with_costs(by_episode)
         trained += [agents.as_scheme(jax.tree.map(lambda a, i=i: a[i], states), config,
                                      f"{name}_seed{i}") for i in range(keys.shape[0])]  # fmt: skip
     agent_names = {agent.name for agent in trained}  # the agents have their own rows
