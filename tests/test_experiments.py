@@ -40,7 +40,7 @@ MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGUR
            "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
            "transfer", "profile_floor", "bench_evaluate", "best_learned",
            "apg_ablation", "bench_batch_of_one", "planner_sizing", "prior_floor",
-           "bench_xla_cpu")  # fmt: skip
+           "bench_xla_cpu", "conditional_cost")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -494,6 +494,25 @@ def test_planner_sizing_pairs_every_spec_with_the_versus_scheme(tmp_path):
     assert saved["budget"]["system"] == "k10" and saved["budget"]["versus"] == "equal"
 
 
+def test_conditional_cost_script_pairs_both_costs(tmp_path):
+    """equal and sensing at 60 kHz: the conditional difference agrees with the sampled one
+    within their CIs and is the narrower; each scheme's sampled − conditional cost lies
+    within three of its CIs of 0 (one expectation); the JSON holds the rows."""
+    rows = importlib.import_module("experiments.conditional_cost").main(
+        ["--b-max", "60", "--schemes", "equal", "sensing", "--episodes", "128",
+         "--out", str(tmp_path)]
+    )["rows"]  # fmt: skip
+    assert [r["scheme"] for r in rows] == ["equal", "sensing"]
+    sensing = rows[1]
+    gap = abs(sensing["cost_diff_mean"] - sensing["conditional_cost_diff_mean"])
+    assert gap < sensing["cost_diff_ci95"] + sensing["conditional_cost_diff_ci95"]
+    assert sensing["sd_ratio"] > 2 and sensing["conditional_cost_verdict"] == "beats"
+    for row in rows:
+        assert abs(row["sampled_minus_conditional"]) < 3 * row["sampled_minus_conditional_ci95"]
+    saved = json.loads((tmp_path / "conditional_cost.json").read_text())
+    assert saved["rows"] == rows and saved["budget"]["schemes"] == ["equal", "sensing"]
+
+
 @pytest.mark.slow  # ~20 s: greedy's episodes compiled with the floored splits
 def test_prior_floor_costs_scale_with_the_floor(tmp_path):
     """Along greedy's episodes at 20 kHz (sensors switched off), the floored split costs
@@ -643,6 +662,10 @@ def test_cached_references_are_read_back_and_a_tampered_file_recomputed(tmp_path
      ("planner_sizing", ["--specs", "mpc:H=99"], "--specs"),
      ("planner_sizing", ["--episodes", "1"], "--episodes"),
      ("planner_sizing", ["--system", "k10", "--b-max", "1e60"], "--b-max"),
+     ("conditional_cost", ["--schemes", "equal"], "--schemes"),
+     ("conditional_cost", ["--schemes", "equal", "bogus"], "--schemes"),
+     ("conditional_cost", ["--episodes", "1"], "--episodes"),
+     ("conditional_cost", ["--b-max", "0"], "--b-max"),
      ("prior_floor", ["--prior", "prescient"], "--prior"),
      ("prior_floor", ["--floors", "1e-4", "0"], "--floors"),
      ("prior_floor", ["--floors", "1e-50"], "--floors"),  # 0 in float32

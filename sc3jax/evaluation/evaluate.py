@@ -167,18 +167,22 @@ class EvalResult:
     def from_record(cls, record: dict[str, Any]) -> EvalResult:
         """The result that `to_record` wrote (a KeyError names a missing field). A record
         written before the conditional costs were kept reads back with NaN for them."""
-        optional = {"conditional_cost": float("nan"), "episode_conditional_cost": None}
-        fields = {f.name: record.get(f.name, optional.get(f.name)) if f.name in optional
-                  else record[f.name] for f in dataclasses.fields(cls)}  # fmt: skip
+        optional = ("conditional_cost", "episode_conditional_cost")
+        fields = {f.name: record[f.name] for f in dataclasses.fields(cls)
+                  if f.name not in optional}  # fmt: skip
         dtype = np.dtype(record["episode_cost_dtype"])
-        costs = np.asarray(fields["episode_cost"], dtype)
-        conditional = fields["episode_conditional_cost"]
-        conditional = (np.full_like(costs, np.nan) if conditional is None
-                       else np.asarray(conditional, dtype))  # fmt: skip
+        costs = np.asarray(fields.pop("episode_cost"), dtype)
+        unrecorded = np.full(costs.shape, np.nan)
+        conditional = np.asarray(record.get("episode_conditional_cost", unrecorded), dtype)
         if conditional.shape != costs.shape:
             raise ValueError(f"record of {record['scheme']!r}: {conditional.size} conditional "
                              f"costs for {costs.size} episodes")  # fmt: skip
-        return cls(**{**fields, "episode_cost": costs, "episode_conditional_cost": conditional})
+        return cls(
+            **fields,
+            conditional_cost=record.get("conditional_cost", float("nan")),
+            episode_cost=costs,
+            episode_conditional_cost=conditional,
+        )
 
 
 def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
