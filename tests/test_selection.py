@@ -29,7 +29,7 @@ def _result(name: str, costs, diverged: float = 0.0, conditional=None) -> EvalRe
                       cost_ci95=float(1.96 * finite.std(ddof=1) / np.sqrt(finite.size)),
                       state_cost=0.0, input_cost=0.0, throughput=0.0, bandwidth_share=[1.0],
                       diverged=diverged, nonfinite=float(1 - finite.size / costs.size),
-                      expected_cost=0.0, conditional_cost=float(np.nanmean(conditional)),
+                      expected_cost=0.0, conditional_cost=float(np.mean(conditional)),
                       episodes=costs.size, episode_cost=costs,
                       episode_conditional_cost=conditional)  # fmt: skip
 
@@ -120,6 +120,11 @@ def test_a_challenger_with_nonfinite_or_more_diverged_episodes_is_never_kept(epi
         selection = select_candidate({"primary": [_result("p", episodes)], why: [challenger]})
         assert selection.chosen == "primary" and why not in selection.eligible, why
         assert selection.to_dict()["candidates"][why]["eligible"] is False
+    # conditional costs not recorded (NaN): never judged on them, still on the sampled cost
+    unrecorded = _result("u", better, conditional=np.full(better.size, np.nan))
+    validation = {"primary": [_result("p", episodes)], "unrecorded": [unrecorded]}
+    assert select_candidate(validation).chosen == "primary"
+    assert select_candidate(validation, metric="cost").chosen == "unrecorded"
 
 
 def test_bad_candidate_sets_are_refused(episodes):

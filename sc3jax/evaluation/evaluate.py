@@ -421,6 +421,12 @@ def evaluate_stacked(
     return (summary, starts) if with_starts else summary
 
 
+def _finite_mean(values: np.ndarray) -> float:
+    """The mean of the finite values (NaN if there is none)."""
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
+
+
 def pooled(name: str, results: list[EvalResult]) -> EvalResult:
     """Pool the episodes of several evaluations (e.g. seeds of one agent) into one result."""
     costs = np.concatenate([r.episode_cost for r in results])
@@ -436,7 +442,7 @@ def pooled(name: str, results: list[EvalResult]) -> EvalResult:
     n = max(int(finite.sum()), 1)
     return EvalResult(
         scheme=name,
-        cost_mean=float(costs[finite].mean()) if finite.any() else float("nan"),
+        cost_mean=_finite_mean(costs),
         cost_ci95=float(1.96 * costs[finite].std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan"),
         state_cost=avg("state_cost"),
         input_cost=avg("input_cost"),
@@ -445,7 +451,7 @@ def pooled(name: str, results: list[EvalResult]) -> EvalResult:
         diverged=float(np.average([r.diverged for r in results], weights=episodes)),
         nonfinite=float(1 - finite.mean()),
         expected_cost=avg("expected_cost"),
-        conditional_cost=float(np.nanmean(conditional)) if finite.any() else float("nan"),
+        conditional_cost=_finite_mean(conditional),
         episodes=len(costs),
         episode_cost=costs,
         episode_conditional_cost=conditional,
@@ -492,7 +498,8 @@ class PairedDifference:
 PAIRED_METRICS = ("cost", "conditional_cost")
 
 
-def _episode_values(result: EvalResult, metric: str) -> np.ndarray:
+def episode_values(result: EvalResult, metric: str) -> np.ndarray:
+    """The result's per-episode values of `metric` (`PAIRED_METRICS`), as float64."""
     if metric not in PAIRED_METRICS:
         raise ValueError(f"metric: must be one of {PAIRED_METRICS}, got {metric!r}")
     return np.asarray(result.episode_cost if metric == "cost"
@@ -503,7 +510,7 @@ def _per_episode(result: EvalResult, episodes: int, metric: str = "cost") -> np.
     """The result's per-episode costs aligned with `episodes` reference episodes: a pooled
     result of k evaluations on the same key (k·E costs) is averaged over its k parts per
     episode (the seed-averaged agent on exactly the reference's draws)."""
-    costs = _episode_values(result, metric)
+    costs = episode_values(result, metric)
     if costs.size == episodes:
         return costs
     if costs.size % episodes:
@@ -527,7 +534,7 @@ def paired_difference(
       difference result − reference over the episodes that are finite for both; NaN if
       fewer than two are.
     """
-    ref = _episode_values(reference, metric)
+    ref = episode_values(reference, metric)
     mean, ci, n = paired_stats(_per_episode(result, ref.size, metric), ref)
     return PairedDifference(result.scheme, reference.scheme, mean, ci, n, metric)
 

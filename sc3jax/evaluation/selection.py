@@ -23,11 +23,13 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import jax
+import numpy as np
 
 from sc3jax.evaluation.evaluate import (
     PAIRED_METRICS,
     EvalResult,
     PairedDifference,
+    episode_values,
     evaluate,
     paired_difference,
     pooled,
@@ -46,8 +48,8 @@ class Selection:
       validation: every candidate's seeds pooled (`evaluation.pooled`), by name.
       versus_primary: each other candidate's paired difference to the primary in
         `metric` (seed-averaged, per validation episode): the evidence of the choice.
-      eligible: the candidates that could be chosen (no non-finite validation episode
-        and no larger diverged fraction than the primary's).
+      eligible: the candidates that could be chosen (no non-finite validation episode,
+        in the cost or in `metric`, and no larger diverged fraction than the primary's).
       metric: what was paired (`evaluation.PAIRED_METRICS`).
     """
 
@@ -128,6 +130,7 @@ def select_candidate(
               for name in challengers}  # fmt: skip
     eligible = tuple(name for name in pools
                      if pools[name].nonfinite == 0
+                     and np.isfinite(episode_values(pools[name], metric)).all()
                      and pools[name].diverged <= pools[primary].diverged)  # fmt: skip
     winners = [name for name in challengers
                if name in eligible and versus[name].verdict == "beats"]  # fmt: skip
