@@ -8,8 +8,8 @@ the paired difference of the seed-averaged agents on common random numbers, with
 95% CI wholly below 0, the rule behind every "beats" in this project. The difference is
 taken of the conditional cost (`loop.reward.conditional_cost`): the expected per-cycle
 cost given each episode's channels and estimates, the same expectation as the sampled
-cost's without the state noise, which at K = 10 makes paired differences about 20 times
-less variable, so a lead of a few tenths of a percent is resolved. Demanding a win
+cost's without the state noise, so a lead of a few tenths of a percent that the sampled
+cost's noise hides is resolved (model §7). Demanding a win
 rather than a lower mean keeps the primary where the candidates tie (a coin toss on
 noise would otherwise swap a planner correction that beats mpc for a network that ties
 it). The validation key must be one that neither training nor the reported evaluation

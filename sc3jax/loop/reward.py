@@ -44,8 +44,9 @@ def conditional_cost(final_state: EnvState, expected_costs: Array, scenario: Sce
     so Y = tr(S V) + mean_t tr(M P_t) + (tr(S P1) − x̂_{N+1}ᵀ S x̂_{N+1} − tr(S P_{N+1})) / N
     has the expectation of the per-cycle cost mean_t c_t for every allocation that uses
     only the hub's information (the end term replaced by its conditional expectation). Y
-    depends on the episode's channels and on x̂ only: at K = 10 its paired differences
-    between two schemes vary about 20 times less than those of the sampled cost.
+    depends on the episode's channels and on x̂ only, not on the process and measurement
+    noise, so paired differences of Y vary far less than those of the sampled cost
+    wherever that noise dominates (model §7 gives measured ratios).
 
     Args:
       final_state: the state after the episode's last cycle (`run_episode`'s first output).
