@@ -188,9 +188,7 @@ class EvalResult:
 def _summary_and_costs(scenario: Scenario, bound: BoundScheme, key: Array, episodes: int,
                        spread: bool = False):  # fmt: skip
     metrics = episode_metrics(scenario, bound, key, episodes, spread=spread)
-    summary = {**summarize(metrics), "episode_conditional_cost": masked_episode_cost(
-        metrics, "conditional_cost")}  # fmt: skip
-    return summary, metrics["cost"]
+    return summarize_with_costs(metrics), metrics["cost"]
 
 
 def summarize_with_costs(metrics: dict[str, Array]) -> dict[str, Array]:
@@ -507,7 +505,8 @@ def episode_values(result: EvalResult, metric: str) -> np.ndarray:
 
 
 def _per_episode(result: EvalResult, episodes: int, metric: str = "cost") -> np.ndarray:
-    """The result's per-episode costs aligned with `episodes` reference episodes: a pooled
+    """The result's per-episode values of `metric` aligned with `episodes` reference
+    episodes: a pooled
     result of k evaluations on the same key (k·E costs) is averaged over its k parts per
     episode (the seed-averaged agent on exactly the reference's draws)."""
     costs = episode_values(result, metric)

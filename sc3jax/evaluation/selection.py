@@ -134,8 +134,8 @@ def select_candidate(
                      and pools[name].diverged <= pools[primary].diverged)  # fmt: skip
     winners = [name for name in challengers
                if name in eligible and versus[name].verdict == "beats"]  # fmt: skip
-    mean_attr = "cost_mean" if metric == "cost" else metric
-    chosen = min(winners, key=lambda name: getattr(pools[name], mean_attr)) if winners else primary
+    chosen = (min(winners, key=lambda name: episode_values(pools[name], metric).mean())
+              if winners else primary)  # fmt: skip
     return Selection(chosen, primary, pools, versus, eligible, metric)
 
 
