@@ -142,7 +142,7 @@ def test_agent_flags_build_the_config():
     assert (config.policy_delay, config.learning_rate, config.reward) == (3, 5e-4, "expected")
     default = _agent_config(parser.parse_args(["train"]))  # apg, preset best
     assert default == agents.make_config("apg", "best") != agents.APGConfig()
-    # the preset measured best for the scenario: the network below 10 sensors, the
+    # the preset measured best for the scenario: the network below MANY_SENSORS, the
     # correction of mpc from there on; a named preset or agent wins
     few, many = paper_scenario(), paper_scenario(system="k10")
     assert few.num_sensors < agents.apg.MANY_SENSORS <= many.num_sensors

@@ -118,6 +118,9 @@ def test_default_agent_and_presets():
     apg = agents.get_agent("apg")
     assert apg.default_preset_for(few) == apg.default_preset == "best"
     assert apg.default_preset_for(many) == "mpc_residual_floor"
+    assert apg.default_candidates_for(many) == ("mpc_residual_floor", "best")
+    just_below = paper_scenario(num_sensors=agents.apg.MANY_SENSORS - 1)  # a sharp line
+    assert apg.default_candidates_for(just_below) == ("best",)
     with pytest.raises(ValueError, match="no agent has preset 'fast'"):
         agents.default_agent_for("fast")
 

@@ -122,10 +122,13 @@ PRESETS: dict[str, dict[str, Any]] = {
 #: "best" beside it, kept only where it beats it on validation episodes): at
 #: K = n = 10 the network alone ("best") ties mpc at 75–200 kHz, this correction of mpc
 #: beats it with 3/3 seeds at all 8 budgets of the K = 10 figure, 10–200 kHz (README "The
-#: best learned allocator"; at 30 kHz "best" beats the correction, 3/3). Its
-#: training plans with mpc in every cycle, so it takes longer, the more so the more sensors.
-#: Only K = 4 and K = 10 were measured; where between them the better preset changes is not.
-MANY_SENSORS = 10
+#: best learned allocator"; at 30 kHz "best" beats the correction, 3/3). The line is the
+#: fewest sensors where "best" was seen not to beat mpc: at K = n = 5 it ties mpc at 10
+#: and 20 kHz, at K = n = 7, 20 kHz it trails it by 0.7 % where the correction beats it
+#: (conditional cost, 2/2); at K = 4 (the paper's 9 points, and n = 4 of the K = 10
+#: system at 20 kHz) and at K = n = 6 (10, 20 kHz) it beats mpc. Its training plans
+#: with mpc in every cycle, so it takes longer, the more so the more sensors.
+MANY_SENSORS = 5
 #: Largest `APGConfig.prior_floor`: a floor at the equal share of 100 sensors.
 MAX_PRIOR_FLOOR = 1e-2
 
@@ -138,10 +141,12 @@ def measured_best_preset(scenario: Scenario) -> str:
 
     Returns:
       "best" below `MANY_SENSORS` sensors, where it beats greedy and mpc at every
-      paper point measured (K = 4); "mpc_residual_floor" from there on (measured at
-      K = n = 10: it beats both with 3/3 seeds at 10, 20, 30, 50, 75, 100, 150 and
-      200 kHz, where "mpc_residual" ties mpc at 200 kHz, "mpc_residual_keyed" for 2 of 3
-      seeds at 150 kHz and "best" at 75-200 kHz; "best" beats it at 30 kHz)."""
+      point measured (K = 4: the paper's 9, 20 kHz of the K = 10 system at n = 4);
+      "mpc_residual_floor" from there on (at K = n = 7, 20 kHz it beats mpc in the
+      conditional cost where "best" trails it by 0.7 %; at K = n = 10 it beats both
+      with 3/3 seeds at 10, 20, 30, 50, 75, 100, 150 and 200 kHz, where "mpc_residual"
+      ties mpc at 200 kHz, "mpc_residual_keyed" for 2 of 3 seeds at 150 kHz and "best"
+      at 75-200 kHz; "best" beats it at 30 kHz)."""
     return "mpc_residual_floor" if scenario.num_sensors >= MANY_SENSORS else "best"
 
 
@@ -156,7 +161,8 @@ def validation_challengers(scenario: Scenario) -> tuple[str, ...]:
     Returns:
       ("best",) from `MANY_SENSORS` sensors on: at K = n = 10 it beats the correction of
       mpc at 30 kHz (3/3 seeds) and ties it at 50 and 100 kHz, at a tenth of its
-      training time; () below, where "best" itself is the primary."""
+      training time (at K = n = 7, 20 kHz it trails it); () below, where "best" itself
+      is the primary."""
     return ("best",) if scenario.num_sensors >= MANY_SENSORS else ()
 
 
