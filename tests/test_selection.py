@@ -229,7 +229,7 @@ def test_train_select_keeps_what_a_fresh_evaluation_of_the_candidates_keeps(tmp_
 
 
 def test_the_committed_selection_runs_follow_the_rule():
-    """The K = 10 selection runs the README reports (docs/results/selection_k10_*.json):
+    """The selection runs the README reports (docs/results/selection_k*.json; K = 5, 7, 10):
     their candidates are the default's (mpc_residual_floor first, then best, the progress
     line aside), and every recorded choice is the rule applied to the recorded numbers."""
     from pathlib import Path
@@ -237,8 +237,8 @@ def test_the_committed_selection_runs_follow_the_rule():
     from sc3jax.evaluation.evaluate import paired_verdict
 
     results = Path(__file__).parents[1] / "docs" / "results"
-    runs = sorted(results.glob("selection_k10_*.json"))
-    assert runs
+    runs = sorted(results.glob("selection_k*_*.json"))
+    assert {path.name.split("_")[1] for path in runs} >= {"k5", "k7", "k10"}
     for path in runs:
         payload = json.loads(path.read_text())
         for variant, preset in zip(payload["variants"], ("mpc_residual_floor", "best"),

@@ -124,10 +124,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 #: beats it with 3/3 seeds at all 8 budgets of the K = 10 figure, 10–200 kHz (README "The
 #: best learned allocator"; at 30 kHz "best" beats the correction, 3/3). The line is the
 #: fewest sensors where "best" was seen not to beat mpc: at K = n = 5 it ties mpc at 10
-#: and 20 kHz, at K = n = 7, 20 kHz it trails it by 0.7 % where the correction beats it
-#: (conditional cost, 2/2); at K = 4 (the paper's 9 points, and n = 4 of the K = 10
-#: system at 20 kHz) and at K = n = 6 (10, 20 kHz) it beats mpc. Its training plans
-#: with mpc in every cycle, so it takes longer, the more so the more sensors.
+#: and 20 kHz, at K = n = 7, 20 kHz it trails it by 0.7 %; at both, 20 kHz, the
+#: correction beats mpc (conditional cost, 2/2) and is kept; at K = 4 (the paper's 9
+#: points, and n = 4 of the K = 10 system at 20 kHz) and at K = n = 6 (10, 20 kHz) "best"
+#: beats mpc. Its training plans with mpc in every cycle, so it takes longer, the more
+#: so the more sensors.
 MANY_SENSORS = 5
 #: Largest `APGConfig.prior_floor`: a floor at the equal share of 100 sensors.
 MAX_PRIOR_FLOOR = 1e-2
