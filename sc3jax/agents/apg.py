@@ -143,11 +143,11 @@ def measured_best_preset(scenario: Scenario) -> str:
     Returns:
       "best" below `MANY_SENSORS` sensors, where it beats greedy and mpc at every
       point measured (K = 4: the paper's 9, 20 kHz of the K = 10 system at n = 4);
-      "mpc_residual_floor" from there on (at K = n = 7, 20 kHz it beats mpc in the
-      conditional cost where "best" trails it by 0.7 %; at K = n = 10 it beats both
-      with 3/3 seeds at 10, 20, 30, 50, 75, 100, 150 and 200 kHz, where "mpc_residual"
-      ties mpc at 200 kHz, "mpc_residual_keyed" for 2 of 3 seeds at 150 kHz and "best"
-      at 75-200 kHz; "best" beats it at 30 kHz)."""
+      "mpc_residual_floor" from there on (at K = n = 5 and 7, 20 kHz it beats mpc in
+      the conditional cost where "best" ties it and trails it by 0.7 %; at K = n = 10
+      it beats both with 3/3 seeds at 10, 20, 30, 50, 75, 100, 150 and 200 kHz, where
+      "mpc_residual" ties mpc at 200 kHz, "mpc_residual_keyed" for 2 of 3 seeds at
+      150 kHz and "best" at 75-200 kHz; "best" beats it at 30 kHz)."""
     return "mpc_residual_floor" if scenario.num_sensors >= MANY_SENSORS else "best"
 
 
@@ -162,8 +162,8 @@ def validation_challengers(scenario: Scenario) -> tuple[str, ...]:
     Returns:
       ("best",) from `MANY_SENSORS` sensors on: at K = n = 10 it beats the correction of
       mpc at 30 kHz (3/3 seeds) and ties it at 50 and 100 kHz, at a tenth of its
-      training time (at K = n = 7, 20 kHz it trails it); () below, where "best" itself
-      is the primary."""
+      training time (at K = n = 5 and 7, 20 kHz it trails it); () below, where "best"
+      itself is the primary."""
     return ("best",) if scenario.num_sensors >= MANY_SENSORS else ()
 
 
