@@ -229,7 +229,7 @@ def test_train_select_keeps_what_a_fresh_evaluation_of_the_candidates_keeps(tmp_
 
 
 def test_the_committed_selection_runs_follow_the_rule():
-    """The selection runs the README reports (docs/results/selection_k*.json; K = 5, 7, 10):
+    """The selection runs the README reports (docs/results/selection_k*.json; K = 5-7, 10):
     their candidates are the default's (mpc_residual_floor first, then best, the progress
     line aside), and every recorded choice is the rule applied to the recorded numbers."""
     from pathlib import Path
@@ -238,7 +238,7 @@ def test_the_committed_selection_runs_follow_the_rule():
 
     results = Path(__file__).parents[1] / "docs" / "results"
     runs = sorted(results.glob("selection_k*_*.json"))
-    assert {path.name.split("_")[1] for path in runs} >= {"k5", "k7", "k10"}
+    assert {path.name.split("_")[1] for path in runs} >= {"k5", "k6", "k7", "k10"}
     for path in runs:
         payload = json.loads(path.read_text())
         for variant, preset in zip(payload["variants"], ("mpc_residual_floor", "best"),

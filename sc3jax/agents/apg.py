@@ -124,7 +124,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 #: beats it with 3/3 seeds at all 8 budgets of the K = 10 figure, 10–200 kHz (README "The
 #: best learned allocator"; at 30 kHz "best" beats the correction, 3/3). The line is the
 #: fewest sensors where "best" was seen not to beat mpc: at K = n = 5 it ties mpc at 10
-#: and 20 kHz, at K = n = 7, 20 kHz it trails it by 0.7 %; at both, 20 kHz, the
+#: and 20 kHz, at K = n = 7, 20 kHz it trails it by 0.7 %; at 20 kHz at both the
 #: correction beats mpc (conditional cost, 2/2) and is kept; at K = 4 (the paper's 9
 #: points, and n = 4 of the K = 10 system at 20 kHz) and at K = n = 6 (10, 20 kHz) "best"
 #: beats mpc. Its training plans with mpc in every cycle, so it takes longer, the more
@@ -162,8 +162,8 @@ def validation_challengers(scenario: Scenario) -> tuple[str, ...]:
     Returns:
       ("best",) from `MANY_SENSORS` sensors on: at K = n = 10 it beats the correction of
       mpc at 30 kHz (3/3 seeds) and ties it at 50 and 100 kHz, at a tenth of its
-      training time (at K = n = 5 and 7, 20 kHz it trails it); () below, where "best"
-      itself is the primary."""
+      training time (at 20 kHz: K = n = 6, beats it and is kept; K = n = 5 and 7,
+      trails it); () below, where "best" itself is the primary."""
     return ("best",) if scenario.num_sensors >= MANY_SENSORS else ()
 
 

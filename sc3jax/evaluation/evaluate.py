@@ -506,9 +506,9 @@ def episode_values(result: EvalResult, metric: str) -> np.ndarray:
 
 def _per_episode(result: EvalResult, episodes: int, metric: str = "cost") -> np.ndarray:
     """The result's per-episode values of `metric` aligned with `episodes` reference
-    episodes: a pooled
-    result of k evaluations on the same key (k·E costs) is averaged over its k parts per
-    episode (the seed-averaged agent on exactly the reference's draws)."""
+    episodes: a pooled result of k evaluations on the same key (k·E values) is averaged
+    over its k parts per episode (the seed-averaged agent on exactly the reference's
+    draws)."""
     costs = episode_values(result, metric)
     if costs.size == episodes:
         return costs
