@@ -27,19 +27,24 @@ LEGACY_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
 #: Set once the probe has run, so that xdist's workers (which inherit the environment of
 #: the process that probed) do not probe again.
 _PROBED = "SC3JAX_TESTS_EMITTERS_PROBED"
-#: The files that took longest (10-30 s each on 2 cores, jaxlib 0.10.2), slowest first:
+#: The files that took longest (12-60 s each on 2 cores, jaxlib 0.10.2), slowest first:
 #: the workers take them before the short files, which then even out the finish. Only the
 #: order of the files depends on this list.
 SLOWEST_FIRST = (
-    "test_tokens.py",
     "test_apg.py",
+    "test_selection.py",
+    "test_tokens.py",
     "test_schemes.py",
-    "test_residual.py",
-    "test_ppo.py",
+    "test_experiments.py",
+    "test_reward.py",
     "test_trainer.py",
+    "test_ppo.py",
+    "test_networks.py",
+    "test_export.py",
+    "test_residual.py",
+    "test_control.py",
     "test_env.py",
     "test_sac.py",
-    "test_networks.py",
 )
 
 

@@ -9,6 +9,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from sc3jax import agents, env, paper_scenario, schemes
@@ -243,6 +244,18 @@ def test_distilled_actor_reproduces_the_teacher_on_held_out_states():
         apg.distill(jax.random.key(0), s, config, teacher="prescient", updates=1)
 
 
+def test_each_dagger_step_takes_distill_epochs_adam_steps():
+    """`distill_epochs`: E Adam steps on each DAgger step's labels (optax's Adam count), the
+    loss recorded before the first of them finite."""
+    s = paper_scenario(B_max=50e3)
+    config = apg.APGConfig(total_steps=8 * 4, num_envs=8, window=4, distill_epochs=3)
+    state, metrics = apg.distill(jax.random.key(0), s, config, teacher="greedy", updates=2)
+    [(_, count)] = optax.tree_utils.tree_get_all_with_path(state.opt_state, "count")
+    assert int(count) == 3 * 2
+    assert metrics["distill_loss"].shape == (2,) and np.isfinite(metrics["distill_loss"]).all()
+
+
+@pytest.mark.slow  # compiles two distillations (1 and 4 epochs)
 def test_more_epochs_per_dagger_step_fit_the_teacher_closer_per_label():
     """`distill_epochs`: E Adam steps on each DAgger step's labels. A step's loss is
     recorded before its first Adam step, on states the actor has not been fitted to (a

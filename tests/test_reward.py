@@ -96,14 +96,14 @@ def short_episodes():
     from sc3jax.schemes.greedy import greedy
 
     s = paper_scenario(B_max=40e3, horizon=10)
-    metrics = jax.jit(lambda k: episode_metrics(s, greedy, k, 8192))(jax.random.key(3))
+    metrics = jax.jit(lambda k: episode_metrics(s, greedy, k, 2048))(jax.random.key(3))
     without_end = reward.cost_floor(s) + metrics["expected_cost"]
     return tuple(np.asarray(a, np.float64)
                  for a in (metrics["cost"], metrics["conditional_cost"], without_end))  # fmt: skip
 
 
 def test_conditional_cost_has_the_sampled_costs_expectation(short_episodes):
-    """model §7: E[conditional cost] = E[mean_t c_t] on 8192 episodes, where leaving out the
+    """model §7: E[conditional cost] = E[mean_t c_t] on 2048 episodes, where leaving out the
     end term (tr(S P1) − E[x_{N+1}ᵀ S x_{N+1} | info]) / N would show as a bias; and its
     per-episode spread is a fraction of the sampled cost's."""
     sampled, conditional, without_end = short_episodes

@@ -195,10 +195,11 @@ def test_train_select_keeps_what_a_fresh_evaluation_of_the_candidates_keeps(tmp_
     from sc3jax.agents import checkpoint
 
     out = tmp_path / "run"
-    argv = ["train", "--select", "default", "tokens", "--total-steps", "256", "--num-envs",
-            "8", "--seeds", "2", "--episodes", "8", "--validation-episodes", "16",
-            "--baselines", "equal", "--eval-episodes", "0", "--quiet",
-            "--out", str(out)]  # fmt: skip
+    # PPO's two presets compile faster than APG's; the selection is the same for any agent
+    argv = ["train", "--algo", "ppo", "--select", "paper", "tuned", "--total-steps", "256",
+            "--num-envs", "8", "--num-steps", "16", "--minibatch-size", "32", "--seeds", "2",
+            "--episodes", "8", "--validation-episodes", "16", "--baselines", "equal",
+            "--eval-episodes", "0", "--quiet", "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     assert "selection on validation episodes: kept" in capsys.readouterr().out
     record = json.loads((out / "selection.json").read_text())
@@ -206,14 +207,14 @@ def test_train_select_keeps_what_a_fresh_evaluation_of_the_candidates_keeps(tmp_
     evaluation = json.loads((out / "evaluation.json").read_text())["config"]
     assert evaluation["preset"] == record["chosen"] and evaluation["selection"]["chosen"]
     # the candidates saved, re-evaluated on the validation key: the same choice
-    presets = ("default", "tokens")
+    presets = ("paper", "tuned")
     loaded = {p: checkpoint.load(out / "candidates" / p / "checkpoint") for p in presets}
     schemes = {p: agents.seed_schemes(state, config) for p, (state, config, _) in loaded.items()}
-    scenario = loaded["default"][2]
+    scenario = loaded["paper"][2]
     again = select_candidate(validate_candidates(scenario, schemes, jax.random.PRNGKey(1), 16))
     assert again.chosen == record["chosen"]
-    recorded = record["candidates"]["tokens"]["vs_primary_mean"]
-    np.testing.assert_allclose(again.versus_primary["tokens"].diff_mean, recorded, rtol=1e-5)
+    recorded = record["candidates"]["tuned"]["vs_primary_mean"]
+    np.testing.assert_allclose(again.versus_primary["tuned"].diff_mean, recorded, rtol=1e-5)
     # DIR/checkpoint holds the kept candidate
     state, config, _ = checkpoint.load(out / "checkpoint")
     kept_state, kept_config, _ = loaded[record["chosen"]]

@@ -328,6 +328,8 @@ def init_actor(key: Array, scenario: Scenario, config: APGConfig) -> Params:
     return Actor(scenario.num_sensors, 1, config.hidden).init(key, dummy)
 
 
+# jitted: op by op, a network's initialisation compiles each of its dozens of ops
+@functools.partial(jax.jit, static_argnames=("config",))
 def init_state(key: Array, scenario: Scenario, config: APGConfig) -> TrainState:
     """A fresh actor (policy gain 0.01: it starts at the equal split), Adam state, unit
     observation statistics and `num_envs` reset environments."""

@@ -246,6 +246,8 @@ class OffPolicyState:
         return self.learner.actor_params
 
 
+# jitted: op by op, a network's initialisation compiles each of its dozens of ops
+@functools.partial(jax.jit, static_argnames=("config", "algorithm"))
 def init_state(
     key: Array, scenario: Scenario, config: OffPolicyConfig, algorithm: Algorithm
 ) -> OffPolicyState:

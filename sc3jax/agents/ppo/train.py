@@ -52,6 +52,7 @@ loop's tiny batched matrix products are much faster).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -134,6 +135,8 @@ def _apply(
     return networks.apply(params, obs, config.network, K, config.hidden)
 
 
+# jitted: op by op, a network's initialisation compiles each of its dozens of ops
+@functools.partial(jax.jit, static_argnames=("config",))
 def init_state(key: Array, scenario: Scenario, config: PPOConfig) -> TrainState:
     """Fresh network (model §4 init), optimiser, observation stats and `num_envs` reset envs."""
     K, N = scenario.num_sensors, config.num_envs
