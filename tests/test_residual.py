@@ -69,10 +69,6 @@ def _residual_config(prior: str) -> apg.APGConfig:
     return agents.make_config("apg", "tokens", prior=prior, total_steps=16, **SMALL)
 
 
-#: A fresh train state, jitted (op by op the token network's init takes seconds).
-_init_state = jax.jit(apg.init_state, static_argnums=(2,))
-
-
 @pytest.mark.parametrize(
     "prior, num_sensors",
     [("sensing", 5), pytest.param("greedy", 3, marks=pytest.mark.slow),
@@ -87,7 +83,7 @@ def test_untrained_residual_allocates_its_prior(prior, num_sensors):
     each switched-off sensor is spent below its rate onset)."""
     s = paper_scenario(num_sensors=num_sensors, B_max=5e3 * num_sensors)
     config = _residual_config(prior)
-    state = _init_state(jax.random.key(0), s, config)
+    state = apg.init_state(jax.random.key(0), s, config)
     visited = _visited_states(s)
     allocate = get_scheme(prior)
 
@@ -113,7 +109,7 @@ def test_residual_gradient_matches_finite_differences(x64):
     of the cycle: it is computed from the window's first state)."""
     s = paper_scenario(num_sensors=3, B_max=20e3, dtype=jnp.float64)
     config = _residual_config("sensing")
-    state = _init_state(jax.random.key(0), s, config)
+    state = apg.init_state(jax.random.key(0), s, config)
     draws = iter(jax.random.split(jax.random.key(5), 64))
     params = jax.tree.map(
         lambda p: 0.3 * jax.random.normal(next(draws), p.shape, jnp.float64), state.actor_params
@@ -202,7 +198,7 @@ def test_scheme_keyed_residual_shares_mpcs_random_numbers():
     costs = {}
     for key_from in ("scheme", "fixed"):
         config = dataclasses.replace(_residual_config("mpc"), prior_key=key_from)
-        state = _init_state(jax.random.key(0), s, config)
+        state = apg.init_state(jax.random.key(0), s, config)
         drl = agents.as_scheme(state, config)
         costs[key_from] = evaluate(s, drl, jax.random.key(4), episodes=16).episode_cost
     mpc_cost = evaluate(s, "mpc", jax.random.key(4), episodes=16).episode_cost
