@@ -40,7 +40,7 @@ MODULES = ("setup", "budgets", "tables", "plotting", "sweeps", "figures", *FIGUR
            "bench_online", "bench_scale", "ppo_quality", "brax_compare", "tune_ppo",
            "transfer", "profile_floor", "bench_evaluate", "best_learned",
            "apg_ablation", "bench_batch_of_one", "planner_sizing", "prior_floor",
-           "bench_xla_cpu", "conditional_cost")  # fmt: skip
+           "bench_xla_cpu", "conditional_cost", "bench_compile_flags")  # fmt: skip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -465,6 +465,21 @@ def test_bench_batch_of_one_times_both_programs_and_they_agree(tmp_path, monkeyp
     assert json.loads((tmp_path / "bench_batch_of_one.json").read_text())["devices"] >= 1
 
 
+@pytest.mark.slow  # two interpreters, each compiling APG's distillation
+def test_bench_compile_flags_times_both_settings(tmp_path):
+    payload = importlib.import_module("experiments.bench_compile_flags").main(
+        ["--repeats", "1", "--out", str(tmp_path)]
+    )
+    settings = payload["settings"]
+    split = "--xla_cpu_parallel_codegen_split_count=1"
+    assert split in settings["one_part"] and split not in settings["default_parts"]
+    assert all(len(v) == 1 and v[0] > 0 for v in payload["seconds"].values())
+    written = json.loads((tmp_path / "bench_compile_flags.json").read_text())
+    assert written["ratio_one_part"] == pytest.approx(
+        payload["seconds"]["one_part"][0] / payload["seconds"]["default_parts"][0]
+    )
+
+
 @pytest.mark.slow  # two interpreters, each compiling a sweep chunk
 def test_bench_xla_cpu_runs_both_settings_and_they_agree(tmp_path):
     payload = importlib.import_module("experiments.bench_xla_cpu").main(
@@ -675,7 +690,8 @@ def test_cached_references_are_read_back_and_a_tampered_file_recomputed(tmp_path
      ("bench_xla_cpu", ["--points", "1e40"], "--points"),  # not a float32
      ("bench_xla_cpu", ["--seeds", "0"], "--seeds"),
      ("bench_xla_cpu", ["--calls", "0"], "--calls"),
-     ("bench_xla_cpu", ["--variant", '{"hiden": 8}'], """--variant '{"hiden": 8}'""")],
+     ("bench_xla_cpu", ["--variant", '{"hiden": 8}'], """--variant '{"hiden": 8}'"""),
+     ("bench_compile_flags", ["--repeats", "0"], "--repeats")],
 )  # fmt: skip
 def test_scripts_refuse_bad_flags(capsys, script, argv, flag):
     """Bad sizes exit with status 2 and one line naming the flag, before any training."""
