@@ -25,7 +25,7 @@ LEGACY_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
 #: XLA:CPU splits a program's LLVM module for parallel code generation; with a test worker
 #: per core there is no core to spare, and one part compiles faster (jaxlib 0.10.2,
 #: `experiments/bench_compile_flags.py`, APG's distillation program: 0.89x the time with
-#: both cores busy, 0.65x on an idle machine).
+#: both cores busy with another job).
 ONE_CODEGEN_PART = "--xla_cpu_parallel_codegen_split_count=1"
 #: XLA is retiring such flags, and an XLA that does not know a flag in XLA_FLAGS aborts the
 #: process, so each is added only after a subprocess with it has compiled a program.
